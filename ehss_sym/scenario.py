@@ -1,0 +1,163 @@
+"""Scenarios: plant parameters, reference, disturbance, sampling, horizon, initial state.
+
+A scenario is the whole numerical set-up of one simulation (SPEC sections 1 and 3).
+The preset ``paper`` is the paper's; a TOML file overrides any field of a preset by
+its SPEC name (a flat table: ``m = 8.0``, ``fs = 500``, ``horizon = 2.0``, and
+optionally ``preset = "paper"`` to name the base).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
+
+from .errors import InputError
+from .parameters import PARAMETER_NAMES, PlantParameters
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One simulation set-up. Times in s, positions in m, pressures in Pa."""
+
+    name: str = "paper"
+    """Label of the scenario (the preset name or the TOML file's stem)."""
+    params: PlantParameters = field(default_factory=PlantParameters)
+    """Plant parameters (Table I)."""
+    yd_amplitude: float = math.pi / 4
+    """Reference amplitude [m]: y_d = A sin(2 pi f t) (Eq. 12)."""
+    yd_frequency: float = 1.0
+    """Reference frequency f [Hz] (Eq. 12)."""
+    fb_amplitude: float = 0.01
+    """Disturbance amplitude [m/s^2] added to v' (Eq. 18, R5)."""
+    fb_frequency: float = 5.0
+    """Disturbance frequency [Hz]: f_b = a sin(2 pi 5 t) = a sin(10 pi t) (Eq. 18)."""
+    fs: float = 1000.0
+    """Sampling frequency [Hz] (Sec. III): Ts = 1/fs."""
+    horizon: float = 5.0
+    """Simulated time T [s]; must be a whole number of samples (SPEC 3)."""
+    y0: float = 0.0
+    """Initial position [m] (R7)."""
+    v0: float = 0.0
+    """Initial velocity [m/s] (R7)."""
+    P1_0: float | None = None
+    """Initial head-side pressure [Pa]; None: P2_0*A2/A1, force balance (R7)."""
+    P2_0: float | None = None
+    """Initial rod-side pressure [Pa]; None: (Ps + Pr)/2 (R7)."""
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            if f.name in ("name", "params"):
+                continue
+            value = getattr(self, f.name)
+            if value is None and f.name in ("P1_0", "P2_0"):
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise InputError(f"scenario key {f.name!r} must be a number, got {value!r}")
+            if not math.isfinite(value):
+                raise InputError(f"scenario key {f.name!r} must be finite, got {value!r}")
+        for name in ("fs", "horizon", "yd_frequency", "fb_frequency"):
+            if getattr(self, name) <= 0:
+                raise InputError(f"scenario key {name!r} must be > 0, got {getattr(self, name)!r}")
+        n = self.horizon * self.fs
+        if abs(n - round(n)) > 1e-9 * max(1.0, n):
+            raise InputError(
+                f"scenario key 'horizon' = {self.horizon!r} s is not a whole number of samples "
+                f"at fs = {self.fs!r} Hz (allowed: multiples of Ts = {1.0 / self.fs!r} s)"
+            )
+        if abs(self.y0) >= self.params.stroke:
+            raise InputError(
+                f"scenario key 'y0' must satisfy |y0| < V0/A1 = {self.params.stroke:.6g} m, got {self.y0!r}"
+            )
+
+    @property
+    def Ts(self) -> float:
+        """Sampling period [s]."""
+        return 1.0 / self.fs
+
+    @property
+    def n_samples(self) -> int:
+        """Number of samples N = T*fs."""
+        return int(round(self.horizon * self.fs))
+
+    @property
+    def period_samples(self) -> int:
+        """Samples in one reference period (rounded)."""
+        return int(round(self.fs / self.yd_frequency))
+
+    def initial_state(self) -> tuple[float, float, float, float]:
+        """Initial plant state (y, v, P1, P2) with rule R7 for unset pressures."""
+        p = self.params
+        P2 = 0.5 * (p.Ps + p.Pr) if self.P2_0 is None else float(self.P2_0)
+        P1 = P2 * p.A2 / p.A1 if self.P1_0 is None else float(self.P1_0)
+        return (float(self.y0), float(self.v0), P1, P2)
+
+    def with_horizon(self, horizon: float) -> "Scenario":
+        """The same scenario over another horizon [s] (validated)."""
+        return replace(self, horizon=float(horizon))
+
+    def signal_vector(self) -> list[float]:
+        """Numeric values of ``SIGNAL_PARAM_NAMES`` (reference and disturbance)."""
+        return [self.yd_amplitude, self.yd_frequency, self.fb_amplitude, self.fb_frequency]
+
+    def as_dict(self) -> dict:
+        """Plain dict of every field (pressures resolved by R7) for JSON output."""
+        y, v, P1, P2 = self.initial_state()
+        out = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "params"}
+        out.update(P1_0=P1, P2_0=P2)
+        out["params"] = {name: getattr(self.params, name) for name in PARAMETER_NAMES}
+        return out
+
+
+SCENARIO_KEYS: tuple[str, ...] = tuple(f.name for f in fields(Scenario) if f.name not in ("name", "params"))
+
+PRESETS: dict[str, Scenario] = {"paper": Scenario()}
+"""Named scenarios usable by every command."""
+
+
+def preset(name: str) -> Scenario:
+    """The preset scenario ``name``."""
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise InputError(f"unknown scenario {name!r} (allowed: {', '.join(sorted(PRESETS))} or a .toml file)") from None
+
+
+def with_overrides(base: Scenario, overrides: dict, name: str | None = None) -> Scenario:
+    """``base`` with fields replaced by SPEC name; parameters of Table I and scenario keys alike."""
+    param_over, scen_over = {}, {}
+    for key, value in overrides.items():
+        if key in PARAMETER_NAMES:
+            param_over[key] = value
+        elif key in SCENARIO_KEYS:
+            scen_over[key] = value
+        else:
+            allowed = ", ".join(("preset",) + PARAMETER_NAMES + SCENARIO_KEYS)
+            raise InputError(f"unknown scenario key {key!r} (allowed: {allowed})")
+    for key, value in list(param_over.items()) + list(scen_over.items()):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise InputError(f"scenario key {key!r} must be a number, got {value!r}")
+    params = replace(base.params, **{k: float(v) for k, v in param_over.items()})
+    return replace(base, name=name or base.name, params=params, **{k: float(v) for k, v in scen_over.items()})
+
+
+def load_scenario(spec: str | Path) -> Scenario:
+    """A preset by name, or a TOML file (``*.toml``) overriding a preset."""
+    text = str(spec)
+    if not text.endswith(".toml"):
+        return preset(text)
+    path = Path(text)
+    if not path.is_file():
+        raise InputError(f"scenario file {text!r} not found")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"scenario file {text!r} is not valid TOML: {exc}") from None
+    base_name = data.pop("preset", "paper")
+    if not isinstance(base_name, str):
+        raise InputError(f"scenario key 'preset' must be a string naming a preset, got {base_name!r}")
+    return with_overrides(preset(base_name), data, name=path.stem)

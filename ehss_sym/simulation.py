@@ -1,0 +1,246 @@
+"""``simulate(...)``: one closed-loop run with its validity status and metrics.
+
+The Python API for notebooks and the engine of ``python -m ehss_sym.simulate``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields, is_dataclass
+
+import casadi as ca
+import numpy as np
+
+from .closedloop import LoopConfig, closed_loop, loop_sample, sample_times
+from .controllers import initial_controller_state
+from .domain import DomainEvent, DomainReport, check_domain
+from .errors import InputError
+from .gains import GAIN_CLASSES, check_controller, gains_dict, gains_vector, make_gains
+from .integrators import DEFAULT_ATOL, DEFAULT_INTEGRATOR, DEFAULT_RTOL, DEFAULT_SUBSTEPS
+from .metrics import Metrics, compute_metrics
+from .plant import parameter_vector
+from .scenario import Scenario, load_scenario
+
+
+@dataclass
+class SimResult:
+    """One run: named arrays on the sample grid t_k = k*Ts (k = 0..N), status and metrics.
+
+    Arrays past ``stop_index`` (an ``invalid``/``diverged`` stop) are cut off: every array
+    holds only the valid samples. ``current[k]`` is i_k, held over [t_k, t_k+1).
+    """
+
+    scenario: Scenario
+    controller: str
+    gains: object
+    mode: str
+    integrator: str
+    t: np.ndarray
+    y: np.ndarray
+    y_d: np.ndarray
+    v: np.ndarray
+    P1: np.ndarray
+    P2: np.ndarray
+    current: np.ndarray
+    controller_states: dict[str, np.ndarray]
+    domain: DomainReport
+    metrics: Metrics
+    substeps: int = DEFAULT_SUBSTEPS
+    rtol: float = DEFAULT_RTOL
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def error(self) -> np.ndarray:
+        """Tracking error e = y_d - y [m]."""
+        return self.y_d - self.y
+
+    @property
+    def status(self) -> str:
+        return self.domain.status
+
+    @property
+    def horizon_s(self) -> float:
+        return self.scenario.horizon
+
+    def as_dict(self) -> dict:
+        """The JSON object of ``python -m ehss_sym.simulate`` (no NaN anywhere)."""
+        m = self.metrics
+        return {
+            "status": self.status,
+            "mae_m": m.mae_m,
+            "mae_mm": m.mae_mm,
+            "steady_mae_mm": m.steady_mae_mm,
+            "lag_ms": m.lag_ms,
+            "max_abs_error_m": m.max_abs_error_m,
+            "max_abs_current": m.max_abs_current,
+            "p1_min_pa": m.p1_min_pa,
+            "p1_max_pa": m.p1_max_pa,
+            "p2_min_pa": m.p2_min_pa,
+            "p2_max_pa": m.p2_max_pa,
+            "stop_time_s": self.domain.stop_time_s,
+            "domain_event": None if self.domain.event is None else self.domain.event.as_dict(),
+            "pressure_event": None if self.domain.pressure_event is None else self.domain.pressure_event.as_dict(),
+            "controller": self.controller,
+            "gains": gains_dict(self.gains),
+            "scenario": self.scenario.as_dict(),
+            "mode": self.mode,
+            "integrator": self.integrator,
+            "substeps": self.substeps if self.integrator == "rk" else None,
+            "rtol": self.rtol if self.integrator == "cvodes" else None,
+            "horizon_s": self.horizon_s,
+        }
+
+    def summary(self) -> str:
+        """A few human-readable lines: status, MAE, lag, extremes."""
+        m = self.metrics
+
+        def f(x, fmt):
+            return "n/a" if x is None else format(x, fmt)
+
+        g = ", ".join(f"{k}={v:g}" for k, v in gains_dict(self.gains).items())
+        lines = [
+            f"{self.controller.upper()} ({g}) on '{self.scenario.name}', {self.mode} mode, {self.integrator}, "
+            f"T = {self.horizon_s:g} s",
+            f"status: {self.status}" + ("" if self.domain.event is None else f" - {self.domain.event.message}"),
+            f"MAE {f(m.mae_mm, '.4f')} mm, steady-state MAE {f(m.steady_mae_mm, '.4f')} mm, "
+            f"lag {f(m.lag_ms, '.3f')} ms",
+            f"max |error| {f(m.max_abs_error_m, '.6g')} m, max |current| {f(m.max_abs_current, '.6g')}, "
+            f"P1 [{f(m.p1_min_pa, '.6g')}, {f(m.p1_max_pa, '.6g')}] Pa, "
+            f"P2 [{f(m.p2_min_pa, '.6g')}, {f(m.p2_max_pa, '.6g')}] Pa",
+        ]
+        if self.domain.stop_index is not None and self.domain.event is not None:
+            lines.append(f"metrics use the {len(self.t) - 1} samples before the stop at {self.domain.stop_time_s} s")
+        return "\n".join(lines)
+
+    def __repr__(self) -> str:
+        return f"<SimResult\n{self.summary()}\n>"
+
+    def plot(self, path=None, axes=None):
+        """Position vs reference, error, current and pressures; saves to ``path`` if given."""
+        import matplotlib
+
+        if path is not None and axes is None:
+            matplotlib.use("Agg", force=False)
+        import matplotlib.pyplot as plt
+
+        if axes is None:
+            fig, axes = plt.subplots(4, 1, figsize=(8, 9), sharex=True)
+        else:
+            fig = axes[0].figure
+        axes[0].plot(self.t, self.y_d, "k--", label="y_d")
+        axes[0].plot(self.t, self.y, label="y")
+        stroke = self.scenario.params.stroke
+        for s in (stroke, -stroke):
+            axes[0].axhline(s, color="r", lw=0.6, ls=":")
+        axes[0].set_ylabel("position [m]")
+        axes[0].legend(loc="upper right")
+        axes[1].plot(self.t, 1e3 * self.error)
+        axes[1].set_ylabel("error [mm]")
+        axes[2].step(self.t[: len(self.current)], self.current, where="post")
+        axes[2].set_ylabel("current i")
+        axes[3].plot(self.t, self.P1 / 1e6, label="P1")
+        axes[3].plot(self.t, self.P2 / 1e6, label="P2")
+        p = self.scenario.params
+        for b in (p.Pr, p.Ps):
+            axes[3].axhline(b / 1e6, color="r", lw=0.6, ls=":")
+        axes[3].set_ylabel("pressure [MPa]")
+        axes[3].set_xlabel("t [s]")
+        axes[3].legend(loc="upper right")
+        axes[0].set_title(f"{self.controller.upper()} - {self.status}")
+        fig.tight_layout()
+        if path is not None:
+            fig.savefig(path, dpi=110)
+        return fig
+
+
+def resolve_scenario(scenario, horizon=None) -> Scenario:
+    sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    if horizon is not None:
+        if isinstance(horizon, bool) or not isinstance(horizon, (int, float)) or not math.isfinite(horizon) \
+                or horizon <= 0:
+            raise InputError(f"horizon must be a finite number of seconds > 0, got {horizon!r}")
+        sc = sc.with_horizon(horizon)
+    return sc
+
+
+def resolve_gains(controller: str, gains):
+    if gains is None:
+        return make_gains(controller)
+    if isinstance(gains, dict):
+        return make_gains(controller, gains)
+    if is_dataclass(gains) and isinstance(gains, GAIN_CLASSES[controller]):
+        return gains
+    raise InputError(f"gains for {controller} must be a dict or {GAIN_CLASSES[controller].__name__}, got {gains!r}")
+
+
+def loop_config(scenario: Scenario, controller: str, mode: str, integrator: str, substeps: int, rtol: float,
+                atol: float) -> LoopConfig:
+    return LoopConfig(controller, mode, integrator, scenario.Ts, scenario.n_samples, int(substeps), float(rtol),
+                      float(atol))
+
+
+def initial_loop_state(scenario: Scenario, cfg: LoopConfig) -> list[float]:
+    y0, v0, P1, P2 = scenario.initial_state()
+    yd0 = scenario.yd_amplitude * math.sin(0.0)
+    return [y0, v0, P1, P2] + initial_controller_state(cfg.controller, cfg.mode, y0, yd0)
+
+
+def run_loop(cfg: LoopConfig, X0, g, p) -> tuple[np.ndarray, np.ndarray, tuple[int, str] | None]:
+    """Evaluate the closed loop; on an integrator failure, step sample by sample to locate it.
+
+    Returns X (N+1 x nx, row k at t_k), i (N,) and the failure (k, reason) or None.
+    """
+    try:
+        X, i = closed_loop(cfg)(X0, g, p)
+        return np.vstack([np.asarray(X0, float), np.array(X).T]), np.array(i).ravel(), None
+    except RuntimeError:
+        pass
+    sample = loop_sample(cfg)
+    tk = sample_times(cfg)
+    rows, cur = [np.asarray(X0, float)], []
+    for k in range(cfg.n_samples):
+        try:
+            Xn, ik = sample(rows[-1], tk[k], g, p)
+        except RuntimeError as exc:
+            reason = next((ln.strip() for ln in str(exc).splitlines() if "CV_" in ln or "failed" in ln),
+                          str(exc).splitlines()[0] if str(exc) else "unknown")
+            return np.vstack(rows), np.array(cur), (k, reason[:200])
+        rows.append(np.array(Xn).ravel())
+        cur.append(float(ik))
+    return np.vstack(rows), np.array(cur), None
+
+
+def simulate(scenario="paper", controller: str = "pd", gains=None, mode: str = "sampled",
+             integrator: str = DEFAULT_INTEGRATOR, horizon: float | None = None, substeps: int = DEFAULT_SUBSTEPS,
+             rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL) -> SimResult:
+    """Simulate the closed loop (SPEC sections 1-4) and return a :class:`SimResult`.
+
+    scenario: a :class:`Scenario`, a preset name (``paper``) or a ``.toml`` file.
+    controller: ``pd`` or ``adrc``; gains: None (the paper's), a dict name -> value
+    (others at the paper's) or a gains dataclass. mode: ``sampled`` or ``continuous``
+    (R9). integrator: ``rk`` (RK4, ``substeps`` per sample) or ``cvodes`` (``rtol``,
+    ``atol``). horizon: seconds, overriding the scenario's (whole number of samples).
+    """
+    check_controller(controller)
+    sc = resolve_scenario(scenario, horizon)
+    g_obj = resolve_gains(controller, gains)
+    cfg = loop_config(sc, controller, mode, integrator, substeps, rtol, atol)
+    X0 = initial_loop_state(sc, cfg)
+    p = parameter_vector(sc)
+    X, cur, failure = run_loop(cfg, X0, gains_vector(g_obj), p)
+    t_all = sample_times(cfg)[: len(X)]
+    par = sc.params
+    dom = check_domain(t_all, X, cfg.state_names, par.stroke, par.Pr, par.Ps, failure)
+    end = len(X) if dom.stop_index is None else dom.stop_index
+    t = t_all[:end]
+    X = X[:end]
+    cur = cur[: min(end, len(cur))]
+
+    def yd_of(tt):
+        return sc.yd_amplitude * np.sin(2 * np.pi * sc.yd_frequency * tt)
+
+    yd = yd_of(t)
+    metrics = compute_metrics(t, X[:, 0], yd, cur, X[:, 2], X[:, 3], None if dom.stop_index is None else end,
+                              sc.period_samples, yd_of, sc.Ts)
+    states = {name: X[:, 4 + k] for k, name in enumerate(cfg.state_names[4:])}
+    return SimResult(sc, controller, g_obj, mode, integrator, t, X[:, 0], yd, X[:, 1], X[:, 2], X[:, 3], cur,
+                     states, dom, metrics, substeps, rtol)
