@@ -12,12 +12,14 @@ and i[k] the current at t_k. Gains g and parameters p stay symbolic inputs.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 
 import casadi as ca
 import numpy as np
 
+from .errors import InputError
 from .controllers import CONTROLLER_STATES, check_mode, controller_flow, controller_step
 from .gains import GAIN_NAMES, check_controller
 from .integrators import DEFAULT_ATOL, DEFAULT_RTOL, DEFAULT_SUBSTEPS, check_integrator, make_step
@@ -49,10 +51,15 @@ class LoopConfig:
         check_controller(self.controller)
         check_mode(self.mode)
         check_integrator(self.integrator)
-        if self.substeps < 1:
-            from .errors import InputError
-
-            raise InputError(f"substeps must be >= 1, got {self.substeps!r}")
+        if isinstance(self.substeps, bool) or not isinstance(self.substeps, int) or self.substeps < 1:
+            raise InputError(f"substeps must be an integer >= 1, got {self.substeps!r}")
+        for name in ("rtol", "atol"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+                    or value <= 0:
+                raise InputError(f"{name} must be a finite number > 0, got {value!r}")
+        if not (self.Ts > 0 and math.isfinite(self.Ts)) or self.n_samples < 1:
+            raise InputError(f"need Ts > 0 and at least one sample, got Ts={self.Ts!r}, N={self.n_samples!r}")
 
     @property
     def state_names(self) -> tuple[str, ...]:

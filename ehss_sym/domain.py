@@ -51,11 +51,12 @@ class DomainReport:
 
 
 def check_domain(t: np.ndarray, X: np.ndarray, names: tuple[str, ...], stroke: float, Pr: float, Ps: float,
-                 failure: tuple[int, str] | None = None) -> DomainReport:
+                 failure: tuple[int, str] | None = None, Ts: float | None = None) -> DomainReport:
     """Status of a run with states ``X[k, :]`` at times ``t[k]`` (R8).
 
     ``failure`` = (k, reason) when the integrator failed while advancing from sample k:
-    samples after k do not exist.
+    samples after k do not exist. ``Ts`` [s] dates a stop past the last sample given
+    (default: the spacing of ``t``).
     """
     n = len(t)
     stop, event = None, None
@@ -87,7 +88,10 @@ def check_domain(t: np.ndarray, X: np.ndarray, names: tuple[str, ...], stroke: f
     pressure_event = _first_pressure_excursion(t[used], X[used], Pr, Ps)
     if event is not None:
         status = "invalid" if event.kind == "chamber_volume" else "diverged"
-        return DomainReport(status, stop, float(t[stop]) if stop < n else None, event, pressure_event)
+        if Ts is None:
+            Ts = float(t[1] - t[0]) if n > 1 else 0.0
+        stop_time = float(t[stop]) if stop < n else float(t[0] + stop * Ts)
+        return DomainReport(status, stop, stop_time, event, pressure_event)
     if pressure_event is not None:
         return DomainReport("left_domain", None, None, pressure_event, pressure_event)
     return DomainReport("ok", None, None, None, None)

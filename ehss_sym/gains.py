@@ -114,6 +114,8 @@ def parse_gains(controller: str, text: str | None):
         try:
             value = float(raw)
         except ValueError:
-            raise InputError(f"gain {name!r} has value {raw.strip()!r}, which is not a number") from None
+            raise InputError(f"gain {name!r} has value {raw.strip()!r}, which is not a number (allowed: a finite number > 0)") from None
+        if name in values:
+            raise InputError(f"gain {name!r} given twice")
         values[name] = value
     return make_gains(controller, values)

@@ -69,6 +69,9 @@ class Scenario:
                 f"scenario key 'horizon' = {self.horizon!r} s is not a whole number of samples "
                 f"at fs = {self.fs!r} Hz (allowed: multiples of Ts = {1.0 / self.fs!r} s)"
             )
+        if round(n) < 1:
+            raise InputError(f"scenario key 'horizon' = {self.horizon!r} s is shorter than one sample "
+                             f"(allowed: multiples >= 1 of Ts = {1.0 / self.fs!r} s)")
         if abs(self.y0) >= self.params.stroke:
             raise InputError(
                 f"scenario key 'y0' must satisfy |y0| < V0/A1 = {self.params.stroke:.6g} m, got {self.y0!r}"
@@ -155,6 +158,8 @@ def load_scenario(spec: str | Path) -> Scenario:
         raise InputError(f"scenario file {text!r} not found")
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise InputError(f"scenario file {text!r} cannot be read: {exc.strerror}") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise InputError(f"scenario file {text!r} is not valid TOML: {exc}") from None
     base_name = data.pop("preset", "paper")

@@ -93,22 +93,24 @@ class SimResult:
         """A few human-readable lines: status, MAE, lag, extremes."""
         m = self.metrics
 
-        def f(x, fmt):
-            return "n/a" if x is None else format(x, fmt)
+        def f(x, fmt, unit=""):
+            return "n/a" if x is None else format(x, fmt) + unit
 
         g = ", ".join(f"{k}={v:g}" for k, v in gains_dict(self.gains).items())
         lines = [
             f"{self.controller.upper()} ({g}) on '{self.scenario.name}', {self.mode} mode, {self.integrator}, "
             f"T = {self.horizon_s:g} s",
             f"status: {self.status}" + ("" if self.domain.event is None else f" - {self.domain.event.message}"),
-            f"MAE {f(m.mae_mm, '.4f')} mm, steady-state MAE {f(m.steady_mae_mm, '.4f')} mm, "
-            f"lag {f(m.lag_ms, '.3f')} ms",
+            f"MAE {f(m.mae_mm, '.4f', ' mm')}, steady-state MAE {f(m.steady_mae_mm, '.4f', ' mm')}, "
+            f"lag {f(m.lag_ms, '.3f', ' ms')}",
             f"max |error| {f(m.max_abs_error_m, '.6g')} m, max |current| {f(m.max_abs_current, '.6g')}, "
             f"P1 [{f(m.p1_min_pa, '.6g')}, {f(m.p1_max_pa, '.6g')}] Pa, "
             f"P2 [{f(m.p2_min_pa, '.6g')}, {f(m.p2_max_pa, '.6g')}] Pa",
         ]
         if self.domain.stop_index is not None and self.domain.event is not None:
-            lines.append(f"metrics use the {len(self.t) - 1} samples before the stop at {self.domain.stop_time_s} s")
+            n = len(self.t) - 1
+            lines.append(f"metrics use the {n} sample{'' if n == 1 else 's'} before the stop at "
+                         f"{self.domain.stop_time_s:.4f} s")
         return "\n".join(lines)
 
     def __repr__(self) -> str:
@@ -149,6 +151,7 @@ class SimResult:
         fig.tight_layout()
         if path is not None:
             fig.savefig(path, dpi=110)
+            plt.close(fig)
         return fig
 
 
@@ -229,7 +232,7 @@ def simulate(scenario="paper", controller: str = "pd", gains=None, mode: str = "
     X, cur, failure = run_loop(cfg, X0, gains_vector(g_obj), p)
     t_all = sample_times(cfg)[: len(X)]
     par = sc.params
-    dom = check_domain(t_all, X, cfg.state_names, par.stroke, par.Pr, par.Ps, failure)
+    dom = check_domain(t_all, X, cfg.state_names, par.stroke, par.Pr, par.Ps, failure, sc.Ts)
     end = len(X) if dom.stop_index is None else dom.stop_index
     t = t_all[:end]
     X = X[:end]

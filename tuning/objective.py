@@ -1,0 +1,124 @@
+"""The tuning objective and constraints as CasADi Functions of the scaled free gains.
+
+Decision variables theta are log-gains over the paper's values,
+``gain = nominal * exp(theta)``, so theta = 0 is the paper's gain set and every gain stays
+positive. From the closed loop of ``ehss_sym.closedloop`` (differentiated by CasADi AD,
+never by finite differences):
+
+- objective: the smooth MAE surrogate (1/N) sum_k sqrt(e_k^2 + eps^2) [mm], eps = ``EPS_M``;
+  the reported MAE is always the exact one, recomputed by plain simulation;
+- constraints ``c(theta) <= 0``: the extremes of P1 and P2 over the horizon within [Pr, Ps]
+  (normalised by Ps - Pr; dropped with ``allow_pressure_excursions``) and |y| below the
+  stroke V0/A1 (normalised by it), i.e. the validity domain of SPEC section 2.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+import atexit
+import os
+import shutil
+import tempfile
+from functools import cached_property
+
+import casadi as ca
+import numpy as np
+
+from ehss_sym.closedloop import LoopConfig, closed_loop, sample_times
+from ehss_sym.gains import GAIN_NAMES, gains_vector
+from ehss_sym.plant import parameter_vector
+from ehss_sym.scenario import Scenario
+from ehss_sym.simulation import initial_loop_state
+
+EPS_M = 1e-4
+"""Smoothing of |e| [m]: sqrt(e^2 + eps^2) - |e| <= eps = 0.1 mm per sample, small against MAEs of tens of mm."""
+
+def jit_options() -> dict:
+    """CasADi options to compile a Function with the system C compiler, or {} if there is none.
+
+    Sources and objects go to a private temporary directory, never to the working directory.
+    """
+    if shutil.which("gcc") is None and shutil.which("cc") is None:
+        return {}
+    tmp = tempfile.mkdtemp(prefix="ehss_jit_")
+    atexit.register(shutil.rmtree, tmp, True)
+    return {"jit": True, "compiler": "shell", "jit_name": "tuning_eval",
+            "jit_options": {"flags": ["-O2"], "verbose": False, "directory": tmp + os.sep}}
+
+
+PRESSURE_CONSTRAINTS = ("P1_max", "P1_min", "P2_max", "P2_min")
+STROKE_CONSTRAINTS = ("y_max", "y_min")
+
+
+@dataclass(frozen=True)
+class TuningProblem:
+    """Objective and constraints of one tuning run (the gains not in ``free`` stay at ``fixed``)."""
+
+    scenario: Scenario
+    cfg: LoopConfig
+    free: tuple[str, ...]
+    """Names of the tuned gains, in the controller's gain order."""
+    nominal: tuple[float, ...]
+    """Gains at theta = 0 (every gain of the controller, in its order)."""
+    allow_pressure_excursions: bool = False
+    compiled: bool = True
+    """Compile the objective and its derivatives to C (JIT) when a compiler exists (about 8x faster)."""
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return GAIN_NAMES[self.cfg.controller]
+
+    @property
+    def constraint_names(self) -> tuple[str, ...]:
+        return STROKE_CONSTRAINTS + (() if self.allow_pressure_excursions else PRESSURE_CONSTRAINTS)
+
+    def gains_of(self, theta) -> list[float]:
+        """All gains (controller order) for the scaled free gains theta."""
+        g = list(self.nominal)
+        for k, name in enumerate(self.free):
+            j = self.names.index(name)
+            g[j] = self.nominal[j] * float(np.exp(theta[k]))
+        return g
+
+    def theta_of(self, gains) -> np.ndarray:
+        """Scaled free gains for a full gain vector or gains dataclass."""
+        g = gains if isinstance(gains, (list, tuple, np.ndarray)) else gains_vector(gains)
+        return np.array([np.log(g[self.names.index(n)] / self.nominal[self.names.index(n)]) for n in self.free])
+
+    @cached_property
+    def functions(self) -> ca.Function:
+        """``tuning_eval(theta) -> (J, c, dJ, dc)``: objective [mm], constraints and their derivatives."""
+        sc, cfg = self.scenario, self.cfg
+        theta = ca.MX.sym("theta", len(self.free))
+        g_parts = []
+        for j, name in enumerate(self.names):
+            if name in self.free:
+                g_parts.append(self.nominal[j] * ca.exp(theta[self.free.index(name)]))
+            else:
+                g_parts.append(ca.MX(self.nominal[j]))
+        g = ca.vertcat(*g_parts)
+        X0 = initial_loop_state(sc, cfg)
+        X, _ = closed_loop(cfg)(X0, g, parameter_vector(sc))
+        t = sample_times(cfg)[1:]
+        yd = sc.yd_amplitude * np.sin(2 * np.pi * sc.yd_frequency * t)
+        e = ca.DM(yd).T - X[0, :]
+        J = 1e3 * ca.sum2(ca.sqrt(e**2 + EPS_M**2)) / cfg.n_samples
+        par = sc.params
+        s, span = par.stroke, par.Ps - par.Pr
+        cons = [(ca.mmax(X[0, :]) - s) / s, (-ca.mmin(X[0, :]) - s) / s]
+        if not self.allow_pressure_excursions:
+            cons += [(ca.mmax(X[2, :]) - par.Ps) / span, (par.Pr - ca.mmin(X[2, :])) / span,
+                     (ca.mmax(X[3, :]) - par.Ps) / span, (par.Pr - ca.mmin(X[3, :])) / span]
+        c = ca.vertcat(*cons)
+        f = ca.Function("tuning_eval", [theta], [J, c, ca.gradient(J, theta), ca.jacobian(c, theta)],
+                        ["theta"], ["J", "c", "dJ", "dc"], jit_options() if self.compiled else {})
+        assert not f.has_free()
+        return f
+
+    def evaluate(self, theta) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+        """(J, c, dJ, dc) as numpy; raises FloatingPointError when any is non-finite."""
+        out = self.functions(theta=np.asarray(theta, float))
+        J, c = float(out["J"]), np.array(out["c"]).ravel()
+        dJ, dc = np.array(out["dJ"]).ravel(), np.array(out["dc"]).reshape(len(c), len(self.free))
+        if not (np.isfinite(J) and np.all(np.isfinite(c)) and np.all(np.isfinite(dJ)) and np.all(np.isfinite(dc))):
+            raise FloatingPointError("non-finite objective or constraint")
+        return J, c, dJ, dc

@@ -1,0 +1,204 @@
+"""``python -m tuning.optimize``: tune PD and ADRC gains for the minimum MAE inside the domain.
+
+For each controller: the paper's gains are simulated, a multi-start local search
+(``tuning.search``) minimises the smooth MAE surrogate with exact CasADi gradients subject
+to the validity domain, the best feasible result is re-simulated exactly and checked with
+the other integrator, and ``tuned_gains.{json,csv,md,tex}`` are written to ``--out``.
+
+Exit status: 0 done (even if no tuned gains were found: the report says so); 2 bad input
+(one line, nothing written); 1 internal failure; 130 interrupted (nothing written).
+"""
+from __future__ import annotations
+
+import argparse
+import platform
+import sys
+import time
+import traceback
+
+import casadi
+import numpy as np
+import scipy
+
+from ehss_sym.cli import _positive_float, _positive_int, check_output_target, debug_enabled
+from ehss_sym.closedloop import LoopConfig
+from ehss_sym.controllers import MODES
+from ehss_sym.errors import InputError
+from ehss_sym.gains import CONTROLLERS, GAIN_NAMES, default_gains, gains_dict, gains_from_vector, gains_vector
+from ehss_sym.integrators import DEFAULT_RTOL, DEFAULT_SUBSTEPS, INTEGRATORS
+from ehss_sym.io import OneLineArgumentParser, json_text, one_line
+from ehss_sym.linearize import spectral_radius
+from ehss_sym.plant import parameter_vector
+from ehss_sym.scenario import PRESETS, Scenario, load_scenario
+from ehss_sym.simulation import initial_loop_state, loop_config, simulate
+
+from .limits import stroke_bound_closed_form
+from .objective import EPS_M, TuningProblem
+from .search import make_starts, multistart
+from .tables import markdown_text, write_tables
+
+PROG = "optimize"
+DEFAULT_STARTS = 6
+DEFAULT_MAX_ITER = 100
+
+
+def build_parser() -> OneLineArgumentParser:
+    p = OneLineArgumentParser(
+        prog=PROG, usage="python -m tuning.optimize [options]", allow_abbrev=False,
+        description="Tune PD and ADRC gains for the minimum MAE inside the model's validity domain, with "
+                    "exact CasADi gradients through the simulated closed loop; write tuned_gains.* tables.",
+        epilog="exit status: 0 done; 2 bad input (one line, nothing written); 1 internal failure; "
+               "130 interrupted (nothing written).")
+    p.add_argument("--scenario", default="paper", metavar="NAME|FILE.toml",
+                   help=f"a preset ({', '.join(sorted(PRESETS))}) or a TOML file (default: paper)")
+    p.add_argument("--controller", choices=CONTROLLERS + ("both",), default="both", help="default: both")
+    p.add_argument("--mode", choices=MODES, default="sampled", help="R9 (default: sampled)")
+    p.add_argument("--integrator", choices=INTEGRATORS, default="rk",
+                   help=f"integrator of the tuning runs: rk (RK4, --substeps per sample, default "
+                        f"{DEFAULT_SUBSTEPS}) or cvodes (--rtol, default {DEFAULT_RTOL:g}); the winner is checked "
+                        "with the other one at tight tolerance (default: rk)")
+    p.add_argument("--substeps", type=_positive_int, default=DEFAULT_SUBSTEPS, metavar="N")
+    p.add_argument("--rtol", type=_positive_float("number"), default=DEFAULT_RTOL, metavar="X")
+    p.add_argument("--horizon", type=_positive_float("number of seconds"), default=None, metavar="SECONDS",
+                   help="simulated time [s], a whole number of samples (default: the scenario's)")
+    p.add_argument("--starts", type=_positive_int, default=DEFAULT_STARTS, metavar="N",
+                   help=f"starts per controller: the paper's gains, a grid, then seeded random draws "
+                        f"(default {DEFAULT_STARTS})")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random starts (default 0)")
+    p.add_argument("--max-iter", type=_positive_int, default=DEFAULT_MAX_ITER, metavar="N",
+                   help=f"SLSQP iterations per start (default {DEFAULT_MAX_ITER})")
+    p.add_argument("--free", default="", metavar="NAME[,NAME]",
+                   help="also tune these gains (ADRC's b0 is fixed at Table II's value unless freed)")
+    p.add_argument("--allow-pressure-excursions", action="store_true",
+                   help="drop the pressure bounds [Pr, Ps] (never the chamber-volume one)")
+    p.add_argument("--no-compile", action="store_true", help="use CasADi's virtual machine, no C compiler")
+    p.add_argument("--out", default="results", metavar="DIR", help="output directory (default: results/)")
+    p.add_argument("--json", default=None, metavar="-", help="'-': also print the report JSON on stdout")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    return p
+
+
+def free_gains(controller: str, extra: list[str]) -> tuple[str, ...]:
+    """Tuned gains: all but b0, plus the freed ones (controller order)."""
+    names = GAIN_NAMES[controller]
+    free = {n for n in names if n != "b0"} | {n for n in extra if n in names}
+    return tuple(n for n in names if n in free)
+
+
+def prepare(args) -> dict:
+    import os
+
+    scenario = load_scenario(args.scenario)
+    if args.horizon is not None:
+        scenario = scenario.with_horizon(args.horizon)
+    controllers = CONTROLLERS if args.controller == "both" else (args.controller,)
+    extra = [n.strip() for n in args.free.split(",") if n.strip()]
+    allowed = sorted({n for c in controllers for n in GAIN_NAMES[c]})
+    for n in extra:
+        if n not in allowed:
+            raise InputError(f"--free: unknown gain {n!r} (allowed: {', '.join(allowed)})")
+    if args.json not in (None, "-"):
+        raise InputError(f"--json {args.json!r}: only '-' is allowed (the files go to --out)")
+    if not os.path.isdir(args.out):
+        raise InputError(f"--out {args.out!r} is not an existing directory")
+    check_output_target(os.path.join(args.out, "tuned_gains.json"), "--out")
+    for c in controllers:  # validates substeps/rtol too
+        loop_config(scenario, c, args.mode, args.integrator, args.substeps, args.rtol, 1e-10)
+    return {"scenario": scenario, "controllers": controllers, "extra": extra}
+
+
+def gain_set(scenario: Scenario, cfg: LoopConfig, label: str, gains: list[float]) -> dict:
+    """One entry of ``gain_sets``: exact re-simulation and the sampled loop's spectral radius."""
+    ctrl = cfg.controller
+    g = gains_from_vector(ctrl, gains)
+    r = simulate(scenario, ctrl, g, cfg.mode, cfg.integrator, substeps=cfg.substeps, rtol=cfg.rtol, atol=cfg.atol)
+    lin_cfg = LoopConfig(ctrl, "sampled", "rk", cfg.Ts, cfg.n_samples, cfg.substeps)
+    rho = spectral_radius(lin_cfg, initial_loop_state(scenario, lin_cfg), gains, parameter_vector(scenario))
+    return {"controller": ctrl, "label": label, "gains": gains_dict(g), "mae_mm": r.metrics.mae_mm,
+            "steady_mae_mm": r.metrics.steady_mae_mm, "lag_ms": r.metrics.lag_ms, "status": r.status,
+            "stop_time_s": r.domain.stop_time_s, "spectral_radius": rho}
+
+
+def run(args, prep, log) -> dict:
+    sc = prep["scenario"]
+    t_start = time.perf_counter()
+    gain_sets, starts_out, flags = [], {}, []
+    for ctrl in prep["controllers"]:
+        cfg = loop_config(sc, ctrl, args.mode, args.integrator, args.substeps, args.rtol, 1e-10)
+        paper = gains_vector(default_gains(ctrl))
+        gain_sets.append(gain_set(sc, cfg, "paper", paper))
+        free = free_gains(ctrl, prep["extra"])
+        problem = TuningProblem(sc, cfg, free, tuple(paper), args.allow_pressure_excursions,
+                                compiled=not args.no_compile)
+        log(f"[{ctrl}] building the objective and its exact derivatives (free gains: {', '.join(free)})")
+        problem.functions
+        starts = make_starts(ctrl, paper, args.starts, args.seed)
+        result = multistart(problem, starts, args.max_iter, log)
+        starts_out[ctrl] = [r.as_dict(ctrl) for r in result.records]
+        flags += [f"{ctrl}: {f}" for f in result.flags]
+        if result.best is not None:
+            entry = gain_set(sc, cfg, "tuned", result.best.gains)
+            entry.update(start=result.best.start.label, solver_status=result.best.solver_status,
+                         iterations=result.best.iterations, check=result.best.check,
+                         feasible_starts=sum(r.feasible for r in result.records), free=list(free))
+            gain_sets.append(entry)
+    bound_mm = 1e3 * stroke_bound_closed_form(sc)
+    for s in gain_sets:
+        if s["label"] == "tuned" and s["mae_mm"] is not None and s["mae_mm"] < bound_mm * (1 - 1e-6):
+            flags.append(f"{s['controller']}: tuned MAE {s['mae_mm']:.4f} mm is below the stroke bound "
+                         f"{bound_mm:.4f} mm: a bug")
+    return {
+        "settings": {"scenario": sc.name, "controllers": list(prep["controllers"]), "mode": args.mode,
+                     "integrator": args.integrator, "substeps": args.substeps if args.integrator == "rk" else None,
+                     "rtol": args.rtol if args.integrator == "cvodes" else None, "horizon_s": sc.horizon,
+                     "starts": args.starts, "seed": args.seed, "max_iter": args.max_iter,
+                     "free_extra": prep["extra"], "allow_pressure_excursions": args.allow_pressure_excursions,
+                     "smoothing_eps_m": EPS_M},
+        "scenario": sc.as_dict(),
+        "stroke_bound_mm": bound_mm,
+        "gain_sets": gain_sets,
+        "starts": starts_out,
+        "flags": flags,
+        "versions": {"python": platform.python_version(), "casadi": casadi.__version__,
+                     "numpy": np.__version__, "scipy": scipy.__version__},
+        "wall_time_s": round(time.perf_counter() - t_start, 2),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:
+        return exc.code if isinstance(exc.code, int) else 2
+
+    def log(msg: str) -> None:
+        if not args.quiet:
+            print(msg, file=sys.stderr if args.json == "-" else sys.stdout, flush=True)
+
+    try:
+        prep = prepare(args)
+        report = run(args, prep, log)
+        json_text(report)  # fails before any file is replaced
+        paths = write_tables(report, args.out)
+        if not args.quiet:
+            log(markdown_text(report))
+            log("wrote " + ", ".join(paths))
+        if args.json == "-":
+            sys.stdout.write(json_text(report))
+    except InputError as exc:
+        print(f"{PROG}: error: {one_line(exc)}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{PROG}: error: interrupted, nothing written", file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001 - the command's last line of defence
+        if debug_enabled():
+            traceback.print_exc(file=sys.stderr)
+        print(f"{PROG}: internal error: {type(exc).__name__}: {one_line(exc)[:300]}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
