@@ -24,7 +24,7 @@ from pathlib import Path
 from .errors import InputError
 from .gains import CONTROLLERS, GAIN_NAMES, default_gains, gains_dict, parse_gains
 from .controllers import MODES
-from .integrators import DEFAULT_RTOL, DEFAULT_SUBSTEPS, INTEGRATORS
+from .integrators import DEFAULT_RTOL, DEFAULT_SUBSTEPS, INTEGRATORS, SIMULATE_INTEGRATOR
 from .io import OneLineArgumentParser, atomic_target, captured_output, json_text, one_line, write_atomic
 from .scenario import PRESETS, load_scenario
 
@@ -93,10 +93,11 @@ def build_parser() -> OneLineArgumentParser:
     parser.add_argument("--mode", choices=MODES, default="sampled",
                         help="sampled: controller at t_k = k*Ts with zero-order hold; continuous: controller "
                              "states as ODEs with the plant (R9) (default: sampled)")
-    parser.add_argument("--integrator", choices=INTEGRATORS, default="rk",
-                        help="rk: fixed-step classical RK4 with --substeps steps per sample (default "
-                             f"{DEFAULT_SUBSTEPS}); cvodes: SUNDIALS CVODES (BDF, adaptive) at relative "
-                             f"tolerance --rtol (default {DEFAULT_RTOL:g}) (default: rk)")
+    parser.add_argument("--integrator", choices=INTEGRATORS, default=SIMULATE_INTEGRATOR,
+                        help="cvodes: SUNDIALS CVODES (BDF, adaptive) at relative tolerance --rtol (default "
+                             f"{DEFAULT_RTOL:g}); rk: fixed-step classical RK4 with --substeps steps per sample "
+                             f"(default {DEFAULT_SUBSTEPS}), about 5x faster but off by mm where a pressure "
+                             f"rides Ps or Pr (default: {SIMULATE_INTEGRATOR})")
     parser.add_argument("--substeps", type=_positive_int, default=DEFAULT_SUBSTEPS, metavar="N",
                         help=f"RK4 steps per sample, an integer >= 1 (rk only; default {DEFAULT_SUBSTEPS})")
     parser.add_argument("--rtol", type=_positive_float("number"), default=DEFAULT_RTOL, metavar="X",

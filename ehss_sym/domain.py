@@ -25,7 +25,8 @@ class DomainEvent:
     quantity: str
     """The state or chamber concerned (``P1``, ``P2``, ``V1``, ``V2``, a state name, or ``cvodes``)."""
     time_s: float
-    """First time [s] it was seen (for a chamber: interpolated crossing of the stroke)."""
+    """First time [s] it was seen (for a chamber: the crossing of the stroke, extrapolated from the
+    last valid sample with its velocity, at most one sample later)."""
     bound: float | None
     """The bound crossed (Pa for pressures, m for the stroke), or None."""
     value: float | None
@@ -77,9 +78,11 @@ def check_domain(t: np.ndarray, X: np.ndarray, names: tuple[str, ...], stroke: f
     if out.any() and (stop is None or int(np.argmax(out)) < stop):
         k = int(np.argmax(out))
         chamber = "V2" if y[k] > 0 else "V1"
-        y_prev = abs(y[k - 1]) if k > 0 else abs(y[k])
-        frac = (stroke - y_prev) / (abs(y[k]) - y_prev) if abs(y[k]) > y_prev else 1.0
-        t_cross = float(t[k - 1] + frac * (t[k] - t[k - 1])) if k > 0 else float(t[k])
+        t_cross = float(t[k])
+        if k > 0:  # the plant is frozen past the stroke: extrapolate from the last valid sample
+            gap, speed = stroke - abs(y[k - 1]), abs(X[k - 1, 1])
+            step = float(t[k] - t[k - 1])
+            t_cross = float(t[k - 1] + (min(step, gap / speed) if speed > 0 else step))
         stop = k
         event = DomainEvent("chamber_volume", chamber, t_cross, float(np.sign(y[k]) * stroke), float(y[k]),
                             f"chamber volume {chamber} reached zero (|y| >= V0/A1 = {stroke:.6g} m) "

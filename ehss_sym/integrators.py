@@ -12,6 +12,10 @@ import casadi as ca
 
 INTEGRATORS: tuple[str, ...] = ("rk", "cvodes")
 DEFAULT_INTEGRATOR = "rk"
+"""Integrator of the tuning runs (fast; every tuned result is checked with CVODES)."""
+SIMULATE_INTEGRATOR = "cvodes"
+"""Integrator of single simulations: near Ps or Pr the valve term sqrt(Ps - P1) has an unbounded
+derivative and RK4 at 4 substeps errs by mm (Table II ADRC: 7.5 mm at 0.15 s); CVODES does not."""
 DEFAULT_SUBSTEPS = 4
 """RK4 steps per 1 ms sample by default (checked against CVODES in the tests)."""
 DEFAULT_RTOL = 1e-8

@@ -15,7 +15,7 @@ from .controllers import initial_controller_state
 from .domain import DomainEvent, DomainReport, check_domain
 from .errors import InputError
 from .gains import GAIN_CLASSES, check_controller, gains_dict, gains_vector, make_gains
-from .integrators import DEFAULT_ATOL, DEFAULT_INTEGRATOR, DEFAULT_RTOL, DEFAULT_SUBSTEPS
+from .integrators import DEFAULT_ATOL, DEFAULT_RTOL, DEFAULT_SUBSTEPS, SIMULATE_INTEGRATOR
 from .metrics import Metrics, compute_metrics
 from .plant import parameter_vector
 from .scenario import Scenario, load_scenario
@@ -213,15 +213,15 @@ def run_loop(cfg: LoopConfig, X0, g, p) -> tuple[np.ndarray, np.ndarray, tuple[i
 
 
 def simulate(scenario="paper", controller: str = "pd", gains=None, mode: str = "sampled",
-             integrator: str = DEFAULT_INTEGRATOR, horizon: float | None = None, substeps: int = DEFAULT_SUBSTEPS,
+             integrator: str = SIMULATE_INTEGRATOR, horizon: float | None = None, substeps: int = DEFAULT_SUBSTEPS,
              rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL) -> SimResult:
     """Simulate the closed loop (SPEC sections 1-4) and return a :class:`SimResult`.
 
     scenario: a :class:`Scenario`, a preset name (``paper``) or a ``.toml`` file.
     controller: ``pd`` or ``adrc``; gains: None (the paper's), a dict name -> value
     (others at the paper's) or a gains dataclass. mode: ``sampled`` or ``continuous``
-    (R9). integrator: ``rk`` (RK4, ``substeps`` per sample) or ``cvodes`` (``rtol``,
-    ``atol``). horizon: seconds, overriding the scenario's (whole number of samples).
+    (R9). integrator: ``cvodes`` (default; ``rtol``, ``atol``) or ``rk`` (RK4, ``substeps`` per
+    sample; fast, but loses accuracy where a pressure rides Ps or Pr, see ``docs/MODEL.md``). horizon: seconds, overriding the scenario's (whole number of samples).
     """
     check_controller(controller)
     sc = resolve_scenario(scenario, horizon)

@@ -179,7 +179,7 @@ def test_pd_paper_gains_short_horizon_ok(tmp_path, capsys):
     assert REQUIRED_KEYS <= set(data)
     assert data["status"] == "ok"
     assert data["gains"] == {"Kp": 2.0, "Kd": 0.06}
-    assert (data["mode"], data["integrator"], data["horizon_s"]) == ("sampled", "rk", 0.2)
+    assert (data["mode"], data["integrator"], data["horizon_s"]) == ("sampled", "cvodes", 0.2)
     assert data["stop_time_s"] is None and data["domain_event"] is None
     assert data["wall_time_s"] > 0
     assert data["mae_mm"] == pytest.approx(1e3 * data["mae_m"])
@@ -280,15 +280,13 @@ def test_diverged_run_exits_0_and_casadi_noise_is_captured(cvodes_failure):
     assert "CV_TOO_MUCH_WORK" in data["domain_event"]["message"]
 
 
-@pytest.mark.xfail(strict=True, reason="library bug: check_domain sets stop_time_s = None for every integrator "
-                                       "failure (stop == len(t)); see the fix proposed for ehss_sym/domain.py")
 def test_diverged_run_reports_stop_time(cvodes_failure):
     assert cvodes_failure[3]["stop_time_s"] is not None
 
 
 def test_non_finite_state_is_diverged_exit_0(tmp_path, capsys):
     target = tmp_path / "nf.json"
-    code, out, err = run(capsys, "--controller", "pd", "--gains", "Kp=1e300", "--horizon", "0.05",
+    code, out, err = run(capsys, "--controller", "pd", "--gains", "Kp=1e300", "--horizon", "0.05", "--integrator", "rk",
                          "--json", target)
     assert code == 0, err
     data = load_strict(target.read_text())  # huge but finite numbers only, no NaN/Infinity

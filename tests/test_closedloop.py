@@ -70,7 +70,7 @@ def test_paper_pd_5s_metrics_match_scipy_reference(ref_pd_5s):
     """Independent truth: the conftest reference over the paper's 5 s; MAE and steady MAE by the SPEC formulas on
     its samples, lag from a least-squares phase fit over the last period (rk default integrator)."""
     X, _ = ref_pd_5s
-    r = simulate(controller="pd")
+    r = simulate(controller="pd", integrator="rk")
     yd = yd_grid(5000)
     # RK4 y error ~1e-12 m against an MAE of 0.49 m: 1e-8 relative leaves 4 decades of margin
     assert r.metrics.mae_m == pytest.approx(mae(X[:, 0], yd), rel=1e-8)
@@ -118,7 +118,7 @@ def test_nondefault_plant_and_sampling_rate_match_reference(ref):
     P = dict(ref.TABLE1, m=10.0, beta=1.5e7, Ps=2.5e6)
     X, cur, _ = ref.sampled_loop(ref.pd_law(5.0, 0.1, Ts=2e-3), 250, Ts=2e-3, P=P)
     sc = Scenario(params=PlantParameters(m=10.0, beta=1.5e7, Ps=2.5e6), fs=500.0, horizon=0.5)
-    r = simulate(sc, controller="pd", gains=dict(Kp=5.0, Kd=0.1))
+    r = simulate(sc, controller="pd", gains=dict(Kp=5.0, Kd=0.1), integrator="rk")
     assert len(r.t) == 251 and r.t[-1] == pytest.approx(0.5, abs=1e-12)
     np.testing.assert_allclose(r.y, X[:, 0], rtol=0, atol=1e-8)
     np.testing.assert_allclose(r.current, cur, rtol=0, atol=1e-8 * (5 + 2 * 0.1 / 2e-3))
@@ -144,8 +144,6 @@ def test_sampled_adrc_matches_scipy_reference(ref_adrc_150ms):
     assert r.status == "ok"
 
 
-@pytest.mark.xfail(strict=True, reason="default RK4 (4 substeps/sample) is not accurate for the Table II ADRC loop: "
-                                       "7.5 mm error at 150 ms and a spurious left_domain (P1 > Ps)")
 @pytest.mark.parametrize("mode", ["sampled", "continuous"])
 def test_default_integrator_is_accurate_for_table2_adrc(ref, ref_adrc_150ms, mode):
     """Independent truth: the conftest references (sampled: R11 loop; continuous: Eqs. 14, 16, 17 as ODEs), whose
@@ -156,7 +154,9 @@ def test_default_integrator_is_accurate_for_table2_adrc(ref, ref_adrc_150ms, mod
     else:
         X = continuous_adrc_reference(ref, 0.15)
     assert X[:, 2:4].min() > 5e4 and X[:, 2:4].max() < 2e6
-    r = simulate(controller="adrc", horizon=0.15, mode=mode)      # default integrator: rk, 4 substeps
+    # default integrator: cvodes, chosen because RK4 at 4 substeps is off by 7.5 mm (sampled) / 6.1 mm
+    # (continuous) here and reports a spurious left_domain (P1 > Ps, P2 < 0)
+    r = simulate(controller="adrc", horizon=0.15, mode=mode)
     assert np.max(np.abs(r.y - X[:, 0])) < 1e-5
     assert r.status == "ok"
 

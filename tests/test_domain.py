@@ -25,9 +25,11 @@ CROSSING_CASES = [
                  id="adrc-table2-up-cvodes"),
     pytest.param("adrc", None, -math.pi / 4, dict(integrator="cvodes", rtol=1e-10, atol=1e-12), "LSODA", "V1",
                  id="adrc-table2-down-cvodes"),
-    pytest.param("pd", dict(Kp=50.0, Kd=0.5), math.pi / 4, dict(), "DOP853", "V2", id="pd-50-up-rk"),
-    pytest.param("pd", dict(Kp=50.0, Kd=0.5), -math.pi / 4, dict(), "DOP853", "V1", id="pd-50-down-rk"),
-    pytest.param("adrc", None, math.pi / 4, dict(), "LSODA", "V2", id="adrc-table2-up-default-rk",
+    pytest.param("pd", dict(Kp=50.0, Kd=0.5), math.pi / 4, dict(integrator="rk"), "DOP853", "V2", id="pd-50-up-rk"),
+    pytest.param("pd", dict(Kp=50.0, Kd=0.5), -math.pi / 4, dict(integrator="rk"), "DOP853", "V1",
+                 id="pd-50-down-rk"),
+    pytest.param("adrc", None, math.pi / 4, dict(), "LSODA", "V2", id="adrc-table2-up-default-cvodes"),
+    pytest.param("adrc", None, math.pi / 4, dict(integrator="rk"), "LSODA", "V2", id="adrc-table2-up-rk",
                  marks=pytest.mark.xfail(strict=True, reason=RK_ADRC_REASON)),
 ]
 
@@ -41,8 +43,8 @@ def crossing_reference(ref, controller, gains, amp, method):
         law = ref.pd_law(gains["Kp"], gains["Kd"]) if controller == "pd" else ref.adrc_law()
         X, cur, t_cross = ref.sampled_loop(law, 400, amp=amp, method=method, stroke_event=True)
         assert t_cross is not None
-        # the last (1e-6)*stroke = 6.5e-7 m is covered at |v| > 1 m/s in < 1e-6 s: add nothing, it is far below
-        # every tolerance used with it
+        # the event sits 1e-6*stroke = 6.5e-7 m before the wall; at |v| > 1 m/s that is < 1e-6 s, far below the
+        # tolerances this time is used with (1 sample, 5e-5 s), so t_cross is taken as the wall crossing
         assert abs(X[-1, 1]) > 1.0
         _ref_cache[key] = (X, cur, t_cross)
     return _ref_cache[key]
@@ -74,10 +76,6 @@ def test_chamber_volume_zero_is_invalid_at_the_right_sample(ref, controller, gai
     assert json.dumps(r.as_dict(), allow_nan=False)
 
 
-@pytest.mark.xfail(strict=True, reason="domain.check_domain interpolates linearly between y[k-1] and y[k], but the "
-                                       "plant freezes the state once a chamber volume is <= 0 (plant.plant_rhs), so "
-                                       "y[k] sits at ~the stroke and the reported time is ~t_k, not the crossing "
-                                       "(errors 0.68, 0.14, 0.63, 0.37 ms)")
 @pytest.mark.parametrize("controller, gains, amp, opts, method, chamber", CROSSING_CASES[:4])
 def test_chamber_crossing_time_is_interpolated(ref, controller, gains, amp, opts, method, chamber):
     """Independent truth: the solve_ivp event time t*. The DomainEvent documents an 'interpolated crossing of the
@@ -161,17 +159,19 @@ def test_check_domain_nan_row_is_diverged():
 
 @pytest.mark.parametrize("sign, chamber", [(1.0, "V2"), (-1.0, "V1")])
 def test_check_domain_stroke_crossing_is_invalid_with_interpolated_time(sign, chamber):
-    """Independent truth: |y| = 0.60 at t = 3 ms and 0.70 at 4 ms; linear interpolation by hand puts |y| = V0/A1
-    at t = 3e-3 + (0.649718 - 0.6)/(0.7 - 0.6)*1e-3 = 3.49718e-3 s. Chamber V2 for y > 0, V1 for y < 0."""
+    """Independent truth: uniform motion y_k = 0.15*k m, v = 150 m/s (consistent samples, so interpolating y or
+    extrapolating with v give the same answer): |y| = 0.60 at 4 ms and 0.75 at 5 ms, and by hand |y| = V0/A1 at
+    t = 4e-3 + (0.649718 - 0.6)/0.15*1e-3 = 4.33145e-3 s. Chamber V2 for y > 0, V1 for y < 0."""
     t, X = synthetic()
-    X[:, 0] = sign * np.array([0.0, 0.2, 0.4, 0.6, 0.7, 0.8, 0.9, 1.0])
+    X[:, 0] = sign * 0.15 * np.arange(8)
+    X[:, 1] = sign * 150.0
     X[6, 2] = PS + 1e5           # a pressure excursion after the stop must not be reported
     rep = check_domain(t, X, NAMES, STROKE, PR, PS)
-    assert rep.status == "invalid" and rep.stop_index == 4 and rep.stop_time_s == pytest.approx(4e-3)
+    assert rep.status == "invalid" and rep.stop_index == 5 and rep.stop_time_s == pytest.approx(5e-3)
     ev = rep.event
     assert ev.kind == "chamber_volume" and ev.quantity == chamber
-    assert ev.time_s == pytest.approx(3e-3 + (STROKE - 0.6) / 0.1 * 1e-3, rel=1e-12)
-    assert ev.bound == pytest.approx(sign * STROKE) and ev.value == pytest.approx(sign * 0.7)
+    assert ev.time_s == pytest.approx(4e-3 + (STROKE - 0.6) / 0.15 * 1e-3, rel=1e-12)
+    assert ev.bound == pytest.approx(sign * STROKE) and ev.value == pytest.approx(sign * 0.75)
     assert rep.pressure_event is None
 
 
@@ -259,13 +259,14 @@ def test_blowing_up_gains_stop_cleanly_without_nan(controller, gains, integrator
         assert r.domain.event.kind == "non_finite"
 
 
-@pytest.mark.xfail(strict=True, reason="domain.check_domain sets stop_time_s = None when the stop index equals "
-                                       "len(t) (integrator failure), so a stopped run reports stop_time_s null and "
-                                       "summary() prints 'before the stop at None s'")
 def test_integrator_failure_reports_a_stop_time():
-    """Independent truth: R8 says a diverged run 'says when'; CVODES fails advancing from t_1 = 1 ms here (the
-    DomainEvent says so), so the run's stop time must be a number, not None."""
+    """Independent truth: R8 says a diverged run 'says when'. CVODES fails advancing from t_1 = 1 ms here, so
+    samples 0 and 1 exist and the first unusable sample is t_2 = 2 ms: the stop time must be that number (as for
+    every other stop, stop_time_s = t[stop_index]), also in as_dict() and the summary."""
     r = simulate(controller="adrc", gains=dict(Kd=1e5), integrator="cvodes", horizon=0.05)
     assert r.status == "diverged" and r.domain.event.kind == "integrator_failure"
-    assert r.as_dict()["stop_time_s"] is not None
-    assert "None s" not in r.summary()
+    assert r.domain.event.time_s == pytest.approx(1e-3, abs=1e-12)
+    assert r.domain.stop_index == 2 and len(r.t) == 2
+    assert r.domain.stop_time_s == pytest.approx(2e-3, abs=1e-12)
+    assert r.as_dict()["stop_time_s"] == pytest.approx(2e-3, abs=1e-12)
+    assert "None" not in r.summary()

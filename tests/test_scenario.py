@@ -129,9 +129,6 @@ def test_r7_follows_overridden_pressures(tmp_path):
     assert (d["P1_0"], d["P2_0"]) == (1.2e6, 1.0e6) and set(PARAMETER_NAMES) == set(d["params"])
 
 
-@pytest.mark.xfail(strict=True, reason="library bug: Scenario accepts a horizon shorter than one sample "
-                                       "(n = T*fs < 1e-9 passes the whole-number test, N = 0); the CLI "
-                                       "rejects it itself")
 def test_horizon_shorter_than_one_sample_is_rejected():
     with pytest.raises(InputError, match="horizon"):
         Scenario(horizon=1e-13)

@@ -173,6 +173,15 @@ def local_search(problem: TuningProblem, theta0: np.ndarray, max_iter: int, repo
         cand = np.clip(np.asarray(res.x, float), lo, hi)
         Jc, cc, _, _ = ev(cand)
         mc = _merit(Jc, cc)
+        if merit[0] == 0.0 and mc[0] > 0.0 and mc[1] < merit[1]:
+            # SLSQP ends slightly outside (its constraints hold only to its tolerance): back off
+            # along the step towards the feasible current point
+            for alpha in 0.5 ** np.arange(1, 8):
+                trial = theta + alpha * (cand - theta)
+                Jt, ct, _, _ = ev(trial)
+                if _merit(Jt, ct)[0] == 0.0 and Jt < merit[1]:
+                    cand, mc = trial, _merit(Jt, ct)
+                    break
         improved = mc[0] < merit[0] or (mc[0] == merit[0] == 0.0 and mc[1] < merit[1])
         if improved:
             gain = merit[1] - mc[1]

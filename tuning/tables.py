@@ -13,7 +13,8 @@ import os
 from ehss_sym.io import json_text, write_atomic
 
 SUMMARY_FIELDS = (("mae_mm", "MAE [mm]"), ("steady_mae_mm", "steady MAE [mm]"), ("lag_ms", "lag [ms]"),
-                  ("spectral_radius", "spectral radius"), ("status", "status"))
+                  ("spectral_radius", "spectral radius"), ("status", "status"), ("stop_time_s", "stop time [s]"))
+"""Summary rows; for a run that stopped (``invalid``/``diverged``) the MAE uses the samples before the stop."""
 
 
 def _fmt(value) -> str:
