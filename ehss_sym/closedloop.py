@@ -46,6 +46,8 @@ class LoopConfig:
     """CVODES relative tolerance (``cvodes`` only)."""
     atol: float = DEFAULT_ATOL
     """CVODES absolute tolerance (``cvodes`` only)."""
+    plant: str = "full"
+    """``full`` (SPEC section 1) or ``reduced`` (Eq. 15; explanatory scenario only)."""
 
     def __post_init__(self) -> None:
         check_controller(self.controller)
@@ -67,9 +69,9 @@ class LoopConfig:
 
 
 @lru_cache(maxsize=None)
-def loop_ode(controller: str) -> ca.Function:
+def loop_ode(controller: str, plant: str = "full") -> ca.Function:
     """Continuous mode: ``loop_ode(X, g, t, p) -> Xdot`` of plant plus controller (R9)."""
-    flow, ode = controller_flow(controller), plant_ode()
+    flow, ode = controller_flow(controller), plant_ode(plant)
     nc = len(CONTROLLER_STATES[(controller, "continuous")])
     X, g = ca.SX.sym("X", 4 + nc), ca.SX.sym("g", len(GAIN_NAMES[controller]))
     t, p = ca.SX.sym("t"), ca.SX.sym("p", len(P_NAMES))
@@ -89,13 +91,13 @@ def loop_sample(cfg: LoopConfig) -> ca.Function:
     X, tk = ca.MX.sym("X", nx), ca.MX.sym("tk")
     g, p = ca.MX.sym("g", ng), ca.MX.sym("p", len(P_NAMES))
     if cfg.mode == "sampled":
-        step = make_step(plant_ode(), cfg.integrator, cfg.Ts, cfg.substeps, cfg.rtol, cfg.atol, "plant_step")
+        step = make_step(plant_ode(cfg.plant), cfg.integrator, cfg.Ts, cfg.substeps, cfg.rtol, cfg.atol, "plant_step")
         yd, _ = reference(tk, p)
         c_next, i = controller_step(cfg.controller)(X[4:], X[0], yd, g, cfg.Ts)
         x_next = step(X[:4], i, tk, p)
         X_next = ca.vertcat(x_next, c_next)
     else:
-        step = make_step(loop_ode(cfg.controller), cfg.integrator, cfg.Ts, cfg.substeps, cfg.rtol, cfg.atol,
+        step = make_step(loop_ode(cfg.controller, cfg.plant), cfg.integrator, cfg.Ts, cfg.substeps, cfg.rtol, cfg.atol,
                          "loop_step")
         yd, yd_dot = reference(tk, p)
         _, i = controller_flow(cfg.controller)(X[4:], X[:4], yd, yd_dot, g)

@@ -11,12 +11,15 @@ from dataclasses import astuple, dataclass, fields, replace
 from .errors import InputError
 
 
-def _check_positive(obj) -> None:
+def _check_positive(obj, may_be_zero: tuple[str, ...] = ()) -> None:
     for f in fields(obj):
         value = getattr(obj, f.name)
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise InputError(f"gain {f.name!r} must be a number, got {value!r}")
-        if not math.isfinite(value) or value <= 0:
+        if f.name in may_be_zero:
+            if not math.isfinite(value) or value < 0:
+                raise InputError(f"gain {f.name!r} must be finite and >= 0 (0: no derivative action), got {value!r}")
+        elif not math.isfinite(value) or value <= 0:
             raise InputError(f"gain {f.name!r} must be finite and > 0, got {value!r}")
 
 
@@ -27,10 +30,10 @@ class PDGains:
     Kp: float = 2.0
     """Proportional gain [A/m] (K_p1)."""
     Kd: float = 0.06
-    """Derivative gain [A s/m] (K_d1)."""
+    """Derivative gain [A s/m] (K_d1); 0 gives P-only control (Ziegler-Nichols experiments)."""
 
     def __post_init__(self) -> None:
-        _check_positive(self)
+        _check_positive(self, may_be_zero=("Kd",))
 
 
 @dataclass(frozen=True)

@@ -1,9 +1,12 @@
-"""Linearisation of the sampled closed loop at the initial operating point.
+"""Linearisation of the sampled closed loop: Jacobians, equilibria, spectral radius.
 
-The spectral radius of d X_{k+1} / d X_k at X_0, t = 0 tells whether the loop is locally
-stable (< 1) around the point where every run starts (R7 force balance, zero error).
+The spectral radius of d X_{k+1} / d X_k tells whether the loop is locally stable (< 1)
+around a point. At the initial operating point (R7 force balance, zero error, i = 0) the valve
+term is taken on the i >= 0 side (s(0) = 1, R3): the model is not differentiable at i = 0.
 """
 from __future__ import annotations
+
+from functools import lru_cache
 
 import casadi as ca
 import numpy as np
@@ -11,16 +14,35 @@ import numpy as np
 from .closedloop import LoopConfig, loop_sample
 
 
+@lru_cache(maxsize=None)
+def sample_jacobian_function(cfg: LoopConfig) -> ca.Function:
+    """``sample_jacobian(X, tk, g, p) -> J``: d X_{k+1} / d X_k of ``loop_sample``."""
+    sample = loop_sample(cfg)
+    X, tk = ca.MX.sym("X", sample.size1_in(0)), ca.MX.sym("tk")
+    g, p = ca.MX.sym("g", sample.size1_in(2)), ca.MX.sym("p", sample.size1_in(3))
+    f = ca.Function("sample_jacobian", [X, tk, g, p], [ca.jacobian(sample(X, tk, g, p)[0], X)],
+                    ["X", "tk", "g", "p"], ["J"])
+    assert not f.has_free()
+    return f
+
+
 def sample_jacobian(cfg: LoopConfig, X0, g, p, t0: float = 0.0) -> np.ndarray:
     """d X_{k+1} / d X_k of ``loop_sample`` at (X0, t0) for gains g and parameters p."""
-    sample = loop_sample(cfg)
-    X = ca.MX.sym("X", sample.size1_in(0))
-    jac = ca.Function("sample_jacobian", [X], [ca.jacobian(sample(X, t0, g, p)[0], X)])
-    return np.array(jac(X0))
+    return np.array(sample_jacobian_function(cfg)(X0, t0, g, p))
 
 
 def spectral_radius(cfg: LoopConfig, X0, g, p) -> float:
-    """max |eig| of the sampled loop's Jacobian at the initial operating point (sampled mode)."""
+    """max |eig| of the sampled loop's Jacobian at X0, t = 0 (sampled mode)."""
     if cfg.mode != "sampled":
         raise ValueError("the spectral radius is defined for the sampled loop")
     return float(np.max(np.abs(np.linalg.eigvals(sample_jacobian(cfg, X0, g, p)))))
+
+
+def sample_equilibrium(cfg: LoopConfig, X_guess, g, p) -> np.ndarray:
+    """A fixed point X = loop_sample(X, 0, g, p) by Newton's method (time-invariant p only:
+    zero reference and disturbance amplitudes)."""
+    sample = loop_sample(cfg)
+    X = ca.MX.sym("X", sample.size1_in(0))
+    residual = ca.Function("sample_residual", [X], [sample(X, 0.0, g, p)[0] - X])
+    solve = ca.rootfinder("sample_equilibrium", "newton", residual, {"abstol": 1e-10, "max_iter": 100})
+    return np.array(solve(np.asarray(X_guess, float))).ravel()

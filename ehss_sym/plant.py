@@ -17,13 +17,14 @@ from .scenario import Scenario
 
 STATE_NAMES: tuple[str, ...] = ("y", "v", "P1", "P2")
 SIGNAL_PARAM_NAMES: tuple[str, ...] = ("yd_amp", "yd_freq", "fb_amp", "fb_freq")
-P_NAMES: tuple[str, ...] = PLANT_PARAM_NAMES + SIGNAL_PARAM_NAMES
+P_NAMES: tuple[str, ...] = PLANT_PARAM_NAMES + ("reduced_b0",) + SIGNAL_PARAM_NAMES
 """Order of the symbolic parameter vector p."""
 
 
 def parameter_vector(scenario: Scenario) -> list[float]:
     """Numeric p for ``scenario``, ordered as ``P_NAMES``."""
-    return [float(getattr(scenario.params, n)) for n in PLANT_PARAM_NAMES] + scenario.signal_vector()
+    return ([float(getattr(scenario.params, n)) for n in PLANT_PARAM_NAMES] + [float(scenario.reduced_b0)]
+            + scenario.signal_vector())
 
 
 def unpack(p) -> dict:
@@ -95,13 +96,23 @@ def plant_rhs(x, i, t, p):
     return ca.if_else(inside, ca.vertcat(ydot, vdot, P1dot, P2dot), ca.DM.zeros(4))
 
 
+def reduced_rhs(x, i, t, p):
+    """The paper's reduced model Eq. 15 as a plant: y' = v, v' = b0*i + f_b(t); P1, P2 constant.
+
+    Not the paper's plant: the ``reduced`` scenario uses it to show what Eq. 15 alone gives.
+    """
+    q = unpack(p)
+    return ca.vertcat(x[1], q["reduced_b0"] * i + disturbance(t, p), 0 * x[2], 0 * x[3])
+
+
 @lru_cache(maxsize=None)
-def plant_ode() -> ca.Function:
-    """Named Function ``plant_ode(x[4], i, t, p) -> xdot[4]`` (SX)."""
+def plant_ode(kind: str = "full") -> ca.Function:
+    """Named Function ``plant_ode(x[4], i, t, p) -> xdot[4]`` (SX); kind ``full`` or ``reduced``."""
     x = ca.SX.sym("x", 4)
     i = ca.SX.sym("i")
     t = ca.SX.sym("t")
     p = ca.SX.sym("p", len(P_NAMES))
-    f = ca.Function("plant_ode", [x, i, t, p], [plant_rhs(x, i, t, p)], ["x", "i", "t", "p"], ["xdot"])
+    rhs = {"full": plant_rhs, "reduced": reduced_rhs}[kind]
+    f = ca.Function("plant_ode", [x, i, t, p], [rhs(x, i, t, p)], ["x", "i", "t", "p"], ["xdot"])
     assert not f.has_free()
     return f

@@ -19,6 +19,8 @@ except ModuleNotFoundError:  # Python 3.10
 from .errors import InputError
 from .parameters import PARAMETER_NAMES, PlantParameters
 
+PLANTS: tuple[str, ...] = ("full", "reduced")
+
 
 @dataclass(frozen=True)
 class Scenario:
@@ -26,6 +28,11 @@ class Scenario:
 
     name: str = "paper"
     """Label of the scenario (the preset name or the TOML file's stem)."""
+    plant: str = "full"
+    """``full``: the plant of SPEC section 1; ``reduced``: the paper's reduced model Eq. 15,
+    y'' = reduced_b0*i + f_b(t), which is NOT the paper's plant (explanatory scenario only)."""
+    reduced_b0: float = 1.0
+    """Input gain of the reduced model [m/(s^2 A)] (Eq. 15 with Table II's b0 = 1)."""
     params: PlantParameters = field(default_factory=PlantParameters)
     """Plant parameters (Table I)."""
     yd_amplitude: float = math.pi / 4
@@ -50,8 +57,10 @@ class Scenario:
     """Initial rod-side pressure [Pa]; None: (Ps + Pr)/2 (R7)."""
 
     def __post_init__(self) -> None:
+        if self.plant not in PLANTS:
+            raise InputError(f"scenario key 'plant' = {self.plant!r} is not allowed (allowed: {', '.join(PLANTS)})")
         for f in fields(self):
-            if f.name in ("name", "params"):
+            if f.name in ("name", "params", "plant"):
                 continue
             value = getattr(self, f.name)
             if value is None and f.name in ("P1_0", "P2_0"):
@@ -107,6 +116,11 @@ class Scenario:
         """Numeric values of ``SIGNAL_PARAM_NAMES`` (reference and disturbance)."""
         return [self.yd_amplitude, self.yd_frequency, self.fb_amplitude, self.fb_frequency]
 
+    @property
+    def has_chambers(self) -> bool:
+        """True for the full plant: the chamber-volume and pressure checks of SPEC 2 apply."""
+        return self.plant == "full"
+
     def as_dict(self) -> dict:
         """Plain dict of every field (pressures resolved by R7) for JSON output."""
         y, v, P1, P2 = self.initial_state()
@@ -118,8 +132,14 @@ class Scenario:
 
 SCENARIO_KEYS: tuple[str, ...] = tuple(f.name for f in fields(Scenario) if f.name not in ("name", "params"))
 
-PRESETS: dict[str, Scenario] = {"paper": Scenario()}
-"""Named scenarios usable by every command."""
+PRESETS: dict[str, Scenario] = {
+    "paper": Scenario(),
+    "reduced": Scenario(name="reduced", plant="reduced"),
+    "long-stroke": Scenario(name="long-stroke", params=PlantParameters(V0=2.3e-4)),
+}
+"""Named scenarios usable by every command. Only ``paper`` is the paper's model: ``reduced``
+replaces the plant by Eq. 15 (b0 = 1, f_b as given) and ``long-stroke`` has V0 = 2.3e-4 m^3 so
+that the stroke V0/A1 = 1.30 m covers the reference (SPEC 2 note)."""
 
 
 def preset(name: str) -> Scenario:
@@ -141,11 +161,15 @@ def with_overrides(base: Scenario, overrides: dict, name: str | None = None) -> 
         else:
             allowed = ", ".join(("preset",) + PARAMETER_NAMES + SCENARIO_KEYS)
             raise InputError(f"unknown scenario key {key!r} (allowed: {allowed})")
+    plant = scen_over.pop("plant", base.plant)
+    if not isinstance(plant, str):
+        raise InputError(f"scenario key 'plant' must be a string (allowed: {', '.join(PLANTS)}), got {plant!r}")
     for key, value in list(param_over.items()) + list(scen_over.items()):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise InputError(f"scenario key {key!r} must be a number, got {value!r}")
     params = replace(base.params, **{k: float(v) for k, v in param_over.items()})
-    return replace(base, name=name or base.name, params=params, **{k: float(v) for k, v in scen_over.items()})
+    return replace(base, name=name or base.name, params=params, plant=plant,
+                   **{k: float(v) for k, v in scen_over.items()})
 
 
 def load_scenario(spec: str | Path) -> Scenario:

@@ -177,8 +177,8 @@ def resolve_gains(controller: str, gains):
 
 def loop_config(scenario: Scenario, controller: str, mode: str, integrator: str, substeps: int, rtol: float,
                 atol: float) -> LoopConfig:
-    return LoopConfig(controller, mode, integrator, scenario.Ts, scenario.n_samples, int(substeps), float(rtol),
-                      float(atol))
+    return LoopConfig(controller, mode, integrator, scenario.Ts, scenario.n_samples, substeps, rtol, atol,
+                      scenario.plant)
 
 
 def initial_loop_state(scenario: Scenario, cfg: LoopConfig) -> list[float]:
@@ -232,7 +232,9 @@ def simulate(scenario="paper", controller: str = "pd", gains=None, mode: str = "
     X, cur, failure = run_loop(cfg, X0, gains_vector(g_obj), p)
     t_all = sample_times(cfg)[: len(X)]
     par = sc.params
-    dom = check_domain(t_all, X, cfg.state_names, par.stroke, par.Pr, par.Ps, failure, sc.Ts)
+    # the reduced plant (Eq. 15) has no chambers: only the finiteness checks apply to it
+    stroke = par.stroke if sc.has_chambers else math.inf
+    dom = check_domain(t_all, X, cfg.state_names, stroke, par.Pr, par.Ps, failure, sc.Ts)
     end = len(X) if dom.stop_index is None else dom.stop_index
     t = t_all[:end]
     X = X[:end]

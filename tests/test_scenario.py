@@ -155,7 +155,7 @@ def test_parse_gains_adrc_defaults_are_table2():
     ("pd", "Kp", ["'Kp'", "NAME=VALUE"]),
     ("pd", "Kp=fast", ["'Kp'", "not a number"]),
     ("pd", "Kp=0", ["'Kp'", "> 0"]),
-    ("pd", "Kd=-0.06", ["'Kd'", "> 0"]),
+    ("pd", "Kd=-0.06", ["'Kd'", ">= 0"]),
     ("pd", "Kp=nan", ["'Kp'", "finite"]),
     ("adrc", "k1=inf", ["'k1'", "finite"]),
     ("pid", "Kp=1", ["'pid'", "allowed", "pd, adrc"]),
