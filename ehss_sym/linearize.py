@@ -32,10 +32,18 @@ def sample_jacobian(cfg: LoopConfig, X0, g, p, t0: float = 0.0) -> np.ndarray:
 
 
 def spectral_radius(cfg: LoopConfig, X0, g, p) -> float:
-    """max |eig| of the sampled loop's Jacobian at X0, t = 0 (sampled mode)."""
+    """max |eig| of the sampled loop's Jacobian at X0, t = 0 (sampled mode).
+
+    For the ``reduced`` plant (Eq. 15) the pressures are constant states (eigenvalue 1 by
+    construction) and are left out.
+    """
     if cfg.mode != "sampled":
         raise ValueError("the spectral radius is defined for the sampled loop")
-    return float(np.max(np.abs(np.linalg.eigvals(sample_jacobian(cfg, X0, g, p)))))
+    J = sample_jacobian(cfg, X0, g, p)
+    if cfg.plant == "reduced":
+        keep = [k for k in range(J.shape[0]) if k not in (2, 3)]
+        J = J[np.ix_(keep, keep)]
+    return float(np.max(np.abs(np.linalg.eigvals(J))))
 
 
 def sample_equilibrium(cfg: LoopConfig, X_guess, g, p) -> np.ndarray:

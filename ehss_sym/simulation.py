@@ -15,6 +15,7 @@ from .controllers import initial_controller_state
 from .domain import DomainEvent, DomainReport, check_domain
 from .errors import InputError
 from .gains import GAIN_CLASSES, check_controller, gains_dict, gains_vector, make_gains
+from .io import captured_output
 from .integrators import DEFAULT_ATOL, DEFAULT_RTOL, DEFAULT_SUBSTEPS, SIMULATE_INTEGRATOR
 from .metrics import Metrics, compute_metrics
 from .plant import parameter_vector
@@ -190,8 +191,17 @@ def initial_loop_state(scenario: Scenario, cfg: LoopConfig) -> list[float]:
 def run_loop(cfg: LoopConfig, X0, g, p) -> tuple[np.ndarray, np.ndarray, tuple[int, str] | None]:
     """Evaluate the closed loop; on an integrator failure, step sample by sample to locate it.
 
-    Returns X (N+1 x nx, row k at t_k), i (N,) and the failure (k, reason) or None.
+    Returns X (N+1 x nx, row k at t_k), i (N,) and the failure (k, reason) or None. CasADi's
+    dump of every nesting level's inputs after a CVODES failure is swallowed (the failure is
+    reported as one line in the domain event).
     """
+    if cfg.integrator != "cvodes":
+        return _run_loop(cfg, X0, g, p)
+    with captured_output():
+        return _run_loop(cfg, X0, g, p)
+
+
+def _run_loop(cfg: LoopConfig, X0, g, p):
     try:
         X, i = closed_loop(cfg)(X0, g, p)
         return np.vstack([np.asarray(X0, float), np.array(X).T]), np.array(i).ravel(), None

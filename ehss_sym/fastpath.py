@@ -1,0 +1,368 @@
+"""Fast path of the closed loop: one flat sample kernel, compiled to C once, cached on disk.
+
+The 5 s loop is never unrolled. One sample of the loop (``loop_sample``, expanded to SX, with
+the scenario's numeric parameters folded in) is augmented with running accumulators and, for
+the tuning objective, with its forward sensitivities, into one SX Function ``fold_step``
+``(Z, tk, yd_next, g) -> Z_next``. A ``fold_finish`` Function maps the last Z to the outputs.
+
+- compiled: CasADi generates the C of both; a 40-line C driver (written here) loops over the N
+  samples in place (two Z buffers, no trajectory in memory) and exposes CasADi's external API;
+  gcc builds it into a shared object cached under ``cache_dir()`` keyed by the SHA-256 of the
+  source, compiler and flags, so a second process pays no compile. Files are written to a
+  temporary name in the cache directory and renamed atomically (safe for concurrent processes).
+- fallback (no compiler, or ``compiled=False``): the same two Functions in CasADi's virtual
+  machine, the loop as ``fold_step.mapaccum`` (said once on stderr, not an error).
+
+Kernels (``kind``):
+
+- ``objective``: Z = (X, sum_k sqrt(e_k^2 + eps^2), max y, min y, max P1, min P1, max P2, min P2)
+  over the samples t_1..t_N, plus dZ/dg for the gains ``sens`` (forward sensitivities carried
+  through the fold: S_{k+1} = dF/dZ S_k + dF/dg, one forward AD sweep per gain direction inside
+  the SX step). Outputs ``J`` [mm], ``c`` (the six normalised domain constraints of
+  ``tuning.objective``), ``dJ`` = dJ/dg[sens], ``dc`` = dc/dg[sens].
+- ``metrics``: Z = (X, sum sqrt(e^2 + eps^2), sum |e|, valid samples, alive, stop reason,
+  extremes of y, P1, P2 over the valid samples). Output ``stats`` (see ``METRIC_NAMES``): what
+  ``ehss_sym.batch`` needs to give MAE and status as ``simulate`` does (R8), with no trajectory.
+"""
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from .closedloop import LoopConfig, loop_sample, sample_times
+from .errors import InputError
+from .plant import parameter_vector
+from .scenario import Scenario
+
+CACHE_ENV = "EHSS_CACHE_DIR"
+"""Environment variable naming the cache directory of compiled kernels."""
+COMPILER_ENV = "CC"
+"""Environment variable naming the C compiler (default: gcc, then cc on PATH)."""
+COMPILE_FLAGS: tuple[str, ...] = ("-O2", "-fno-math-errno", "-ffp-contract=off", "-fPIC", "-shared")
+"""-O2 (-O3 and -march=native measured no faster here); no fused multiply-add contraction and no
+fast-math, so the compiled kernel gives the virtual machine's numbers to rounding on every x86-64."""
+EPS_M = 1e-4
+"""Smoothing of |e| in the tuning surrogate [m] (the value of ``tuning.objective.EPS_M``)."""
+KINDS: tuple[str, ...] = ("objective", "metrics")
+METRIC_NAMES: tuple[str, ...] = ("J_mm", "abs_err_sum_m", "n_valid", "stop_reason", "y_max", "y_min",
+                                 "P1_max", "P1_min", "P2_max", "P2_min")
+"""Rows of the ``metrics`` kernel's output: smooth surrogate over all N samples [mm]; sum of |e| over
+the valid samples [m]; their number; 0 finished, 1 chamber volume reached zero (|y| >= stroke),
+2 non-finite state; extremes over the valid samples including t_0 [m, Pa]."""
+CONSTRAINT_NAMES: tuple[str, ...] = ("y_max", "y_min", "P1_max", "P1_min", "P2_max", "P2_min")
+
+
+@dataclass
+class CompileStats:
+    """Counters of this process (the tests read them): C compiles run, cache hits, VM fallbacks."""
+
+    compiles: int = 0
+    cache_hits: int = 0
+    fallbacks: int = 0
+    compile_s: float = 0.0
+
+
+STATS = CompileStats()
+_SAID = set()
+
+
+def cache_dir() -> Path:
+    """``$EHSS_CACHE_DIR`` if set, else ``~/.cache/ehss_sym`` (created on first use)."""
+    env = os.environ.get(CACHE_ENV)
+    return Path(env).expanduser() if env else Path.home() / ".cache" / "ehss_sym"
+
+
+def find_compiler() -> str | None:
+    """Path of the C compiler: ``$CC``, else gcc, else cc on PATH; None if there is none."""
+    env = os.environ.get(COMPILER_ENV)
+    for name in ([env] if env else []) + ["gcc", "cc"]:
+        path = shutil.which(name)
+        if path:
+            return path
+    return None
+
+
+@lru_cache(maxsize=None)
+def _compiler_id(compiler: str) -> str:
+    try:
+        out = subprocess.run([compiler, "--version"], capture_output=True, text=True, timeout=30).stdout
+    except (OSError, subprocess.SubprocessError):
+        out = ""
+    return out.splitlines()[0] if out else compiler
+
+
+def _say_once(key: str, msg: str) -> None:
+    if key not in _SAID:
+        _SAID.add(key)
+        print(f"ehss_sym.fastpath: {msg}", file=sys.stderr)
+
+
+def source_key(source: str, compiler: str) -> str:
+    """SHA-256 of the C source, compiler identity, flags and CasADi version (the cache key)."""
+    h = hashlib.sha256()
+    for part in (source, _compiler_id(compiler), " ".join(COMPILE_FLAGS), ca.__version__):
+        h.update(part.encode())
+        h.update(b"\0")
+    return h.hexdigest()
+
+
+def build_shared(name: str, source: str, compiler: str | None = None) -> Path:
+    """The shared object of ``source`` in the cache: compiled at most once per key, atomically renamed."""
+    compiler = compiler or find_compiler()
+    if compiler is None:
+        raise FileNotFoundError("no C compiler (set $CC or install gcc)")
+    key = source_key(source, compiler)
+    d = cache_dir()
+    d.mkdir(parents=True, exist_ok=True)
+    target = d / f"{name}-{key[:24]}.so"
+    if target.is_file():
+        STATS.cache_hits += 1
+        return target
+    import time
+
+    t0 = time.perf_counter()
+    fd, c_path = tempfile.mkstemp(prefix=f".{name}-", suffix=".c", dir=d)
+    so_tmp = c_path[:-2] + ".so.tmp"
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(source)
+        proc = subprocess.run([compiler, *COMPILE_FLAGS, c_path, "-o", so_tmp, "-lm"], capture_output=True,
+                              text=True)
+        if proc.returncode != 0:
+            raise RuntimeError(f"{compiler} failed on {name}: {proc.stderr.strip()[:500]}")
+        os.replace(so_tmp, target)
+    finally:
+        for path in (c_path, so_tmp):
+            if os.path.exists(path):
+                os.remove(path)
+    STATS.compiles += 1
+    STATS.compile_s += time.perf_counter() - t0
+    return target
+
+
+# ------------------------------------------------------------------------------------------ kernels
+@dataclass(frozen=True)
+class KernelSpec:
+    """What fixes a kernel: scenario, loop structure, kind and the gains differentiated."""
+
+    scenario: Scenario
+    cfg: LoopConfig
+    kind: str = "objective"
+    """``objective`` or ``metrics`` (module docstring)."""
+    sens: tuple[int, ...] = ()
+    """Indices (controller gain order) of the gains with forward sensitivities (``objective`` only)."""
+
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise InputError(f"kernel kind must be one of {', '.join(KINDS)}, got {self.kind!r}")
+        if self.cfg.integrator != "rk":
+            raise InputError("the fast path needs the fixed-step 'rk' integrator (CVODES cannot be expanded)")
+        if self.kind == "metrics" and self.sens:
+            raise InputError("the metrics kernel carries no sensitivities")
+
+    @property
+    def label(self) -> str:
+        c = self.cfg
+        s = "".join(str(k) for k in self.sens)
+        return f"ehss_{self.kind}_{c.controller}_{c.mode[0]}{c.substeps}_{c.n_samples}" + (f"_d{s}" if s else "")
+
+
+def _extreme_update(ext, values):
+    """Running (max, min) pairs: strict comparisons, so the first extreme sample wins."""
+    out = []
+    for k, v in enumerate(values):
+        hi, lo = ext[2 * k], ext[2 * k + 1]
+        out += [ca.if_else(v > hi, v, hi), ca.if_else(v < lo, v, lo)]
+    return ca.vertcat(*out)
+
+
+@lru_cache(maxsize=None)
+def kernel_functions(spec: KernelSpec) -> tuple[ca.Function, ca.Function, np.ndarray]:
+    """(``fold_step``, ``fold_finish``, Z0) of ``spec`` as SX Functions (see module docstring)."""
+    sc, cfg = spec.scenario, spec.cfg
+    from .simulation import initial_loop_state
+
+    sample = loop_sample(cfg).expand()
+    nx, ng = sample.size1_in(0), sample.size1_in(2)
+    p = ca.DM(parameter_vector(sc))
+    par = sc.params
+    X0 = np.asarray(initial_loop_state(sc, cfg), float)
+    g, tk, ydn = ca.SX.sym("g", ng), ca.SX.sym("tk"), ca.SX.sym("yd_next")
+    if spec.kind == "objective":
+        Z = ca.SX.sym("Z", nx + 7)
+        X, Jsum, ext = Z[:nx], Z[nx], Z[nx + 1:]
+        Xn, _ = sample(X, tk, g, p)
+        e = ydn - Xn[0]
+        Zn = ca.vertcat(Xn, Jsum + ca.sqrt(e**2 + EPS_M**2), _extreme_update(ext, [Xn[0], Xn[2], Xn[3]]))
+        Z0 = np.concatenate([X0, [0.0], [-np.inf, np.inf] * 3])
+        ns = len(spec.sens)
+        if ns:
+            S = ca.SX.sym("S", Z.numel(), ns)
+            E = ca.SX.zeros(ng, ns)
+            for j, k in enumerate(spec.sens):
+                E[k, j] = 1
+            Sn = ca.jtimes(Zn, ca.vertcat(Z, g), ca.vertcat(S, E))
+            Zin, Zout = ca.vertcat(Z, ca.vec(S)), ca.vertcat(Zn, ca.vec(Sn))
+            Z0 = np.concatenate([Z0, np.zeros(Z.numel() * ns)])
+        else:
+            Zin, Zout = Z, Zn
+        s, span = par.stroke, par.Ps - par.Pr
+        Zf = ca.SX.sym("Z", Zin.numel())
+        Zb = Zf[:Z.numel()]
+        J = 1e3 * Zb[nx] / cfg.n_samples
+        hi_lo = Zb[nx + 1:]
+        c = ca.vertcat((hi_lo[0] - s) / s, (-hi_lo[1] - s) / s, (hi_lo[2] - par.Ps) / span,
+                       (par.Pr - hi_lo[3]) / span, (hi_lo[4] - par.Ps) / span, (par.Pr - hi_lo[5]) / span)
+        outs, names = [J, c], ["J", "c"]
+        if ns:
+            Sf = ca.reshape(Zf[Z.numel():], Z.numel(), ns)
+            outs += [ca.jtimes(J, Zb, Sf), ca.jtimes(c, Zb, Sf)]
+            names += ["dJ", "dc"]
+    else:
+        Z = ca.SX.sym("Z", nx + 11)
+        X, Jsum, abs_sum, n_valid, alive, reason, ext = (Z[:nx], Z[nx], Z[nx + 1], Z[nx + 2], Z[nx + 3],
+                                                        Z[nx + 4], Z[nx + 5:])
+        Xn, _ = sample(X, tk, g, p)
+        e = ydn - Xn[0]
+        finite = ca.SX(1)
+        for k in range(nx):
+            finite = ca.logic_and(finite, ca.fabs(Xn[k]) < np.inf)
+        good = ca.logic_and(alive > 0, ca.logic_and(finite, ca.fabs(Xn[0]) < par.stroke))
+        stopping = ca.logic_and(alive > 0, ca.logic_not(good))
+        new_ext = _extreme_update(ext, [Xn[0], Xn[2], Xn[3]])
+        Zn = ca.vertcat(Xn, Jsum + ca.sqrt(e**2 + EPS_M**2), abs_sum + ca.if_else(good, ca.fabs(e), 0),
+                        n_valid + ca.if_else(good, 1, 0), ca.if_else(good, 1, 0),
+                        ca.if_else(stopping, ca.if_else(finite, 1, 2), reason),
+                        ca.if_else(good, new_ext, ext))
+        Z0 = np.concatenate([X0, [0.0, 0.0, 0.0, 1.0, 0.0], [X0[0], X0[0], X0[2], X0[2], X0[3], X0[3]]])
+        Zin, Zout = Z, Zn
+        Zf = ca.SX.sym("Z", Z.numel())
+        outs = [ca.vertcat(1e3 * Zf[nx] / cfg.n_samples, Zf[nx + 1], Zf[nx + 2], Zf[nx + 4], Zf[nx + 5:])]
+        names = ["stats"]
+    step = ca.Function("fold_step", [Zin, tk, ydn, g], [Zout], ["Z", "tk", "yd_next", "g"], ["Z_next"],
+                       {"cse": True})
+    finish = ca.Function("fold_finish", [Zf, g], outs, ["Z", "g"], names, {"cse": True})
+    assert not step.has_free() and not finish.has_free()
+    return step, finish, Z0
+
+
+def reference_samples(spec: KernelSpec) -> np.ndarray:
+    """y_d(t_k) for k = 1..N [m], as ``tuning.objective`` computes it (numpy)."""
+    sc = spec.scenario
+    t = sample_times(spec.cfg)[1:]
+    return sc.yd_amplitude * np.sin(2 * np.pi * sc.yd_frequency * t)
+
+
+def vm_kernel(spec: KernelSpec) -> ca.Function:
+    """The kernel in CasADi's virtual machine: ``fold_step.mapaccum`` over N, then ``fold_finish``."""
+    step, finish, Z0 = kernel_functions(spec)
+    cfg = spec.cfg
+    g = ca.MX.sym("g", step.size1_in(3))
+    tk = ca.DM(sample_times(cfg)[:-1]).T
+    yd = ca.DM(reference_samples(spec)).T
+    Zall = step.mapaccum("all_samples", cfg.n_samples)(ca.DM(Z0), tk, yd, g)
+    outs = finish(Zall[:, -1], g)
+    f = ca.Function(spec.label, [g], list(outs), ["g"], finish.name_out())
+    assert not f.has_free()
+    return f
+
+
+def _c_double(x: float) -> str:
+    if math.isinf(x):
+        return "HUGE_VAL" if x > 0 else "(-HUGE_VAL)"
+    return repr(float(x))
+
+
+def _c_sparsity(sp: ca.Sparsity) -> str:
+    vals = [sp.size1(), sp.size2()] + list(sp.colind()) + list(sp.row())
+    return ", ".join(str(int(v)) for v in vals)
+
+
+def kernel_source(spec: KernelSpec) -> str:
+    """C source of the compiled kernel: CasADi's code of fold_step/fold_finish plus the loop driver."""
+    step, finish, Z0 = kernel_functions(spec)
+    name = spec.label
+    cfg = spec.cfg
+    cg = ca.CodeGenerator(name, {"with_header": False, "with_export": True})
+    step_n, fin_n = f"{name}_step", f"{name}_finish"
+    for f, fname in ((step, step_n), (finish, fin_n)):
+        cg.add(ca.Function(fname, f.sx_in(), f.call(f.sx_in()), f.name_in(), f.name_out(), {"cse": True}))
+    nz, nout = len(Z0), finish.n_out()
+    yd = reference_samples(spec)
+    lines = [cg.dump(), "", f"/* ---- loop driver of {name}: N = {cfg.n_samples} samples, Ts = {cfg.Ts!r} s ---- */",
+             f"static const casadi_real {name}_YD[{len(yd)}] = {{{', '.join(repr(float(v)) for v in yd)}}};",
+             f"static const casadi_real {name}_Z0[{nz}] = {{{', '.join(_c_double(v) for v in Z0)}}};",
+             f"static const casadi_int {name}_sp_g[] = {{{_c_sparsity(finish.sparsity_in(1))}}};"]
+    for k in range(nout):
+        lines.append(f"static const casadi_int {name}_sp_out{k}[] = {{{_c_sparsity(finish.sparsity_out(k))}}};")
+    out_sp = ", ".join(f"{name}_sp_out{k}" for k in range(nout))
+    out_names = ", ".join(f'"{n}"' for n in finish.name_out())
+    lines.append(f"""
+static const casadi_int* {name}_sp_outs[{nout}] = {{{out_sp}}};
+static const char* {name}_names_out[{nout}] = {{{out_names}}};
+CASADI_SYMBOL_EXPORT casadi_int {name}_n_in(void) {{ return 1; }}
+CASADI_SYMBOL_EXPORT casadi_int {name}_n_out(void) {{ return {nout}; }}
+CASADI_SYMBOL_EXPORT const char* {name}_name_in(casadi_int i) {{ return i == 0 ? "g" : 0; }}
+CASADI_SYMBOL_EXPORT const char* {name}_name_out(casadi_int i) {{ return i >= 0 && i < {nout} ? {name}_names_out[i] : 0; }}
+CASADI_SYMBOL_EXPORT const casadi_int* {name}_sparsity_in(casadi_int i) {{ return i == 0 ? {name}_sp_g : 0; }}
+CASADI_SYMBOL_EXPORT const casadi_int* {name}_sparsity_out(casadi_int i) {{ return i >= 0 && i < {nout} ? {name}_sp_outs[i] : 0; }}
+CASADI_SYMBOL_EXPORT int {name}_work(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw, casadi_int* sz_w) {{
+  casadi_int a1, r1, i1, w1, a2, r2, i2, w2;
+  {step_n}_work(&a1, &r1, &i1, &w1);
+  {fin_n}_work(&a2, &r2, &i2, &w2);
+  if (sz_arg) *sz_arg = 1 + (a1 > a2 ? a1 : a2);
+  if (sz_res) *sz_res = {nout} + (r1 > r2 ? r1 : r2);
+  if (sz_iw) *sz_iw = i1 > i2 ? i1 : i2;
+  if (sz_w) *sz_w = {2 * nz + 1} + (w1 > w2 ? w1 : w2);
+  return 0;
+}}
+CASADI_SYMBOL_EXPORT int {name}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {{
+  const casadi_real* g = arg[0];
+  const casadi_real** a = arg + 1;
+  casadi_real** r = res + {nout};
+  casadi_real *za = w, *zb = w + {nz}, *tk = w + {2 * nz}, *ws = w + {2 * nz + 1}, *tmp;
+  casadi_int k;
+  for (k = 0; k < {nz}; ++k) za[k] = {name}_Z0[k];
+  for (k = 0; k < {cfg.n_samples}; ++k) {{
+    *tk = (casadi_real)k * {cfg.Ts!r};
+    a[0] = za; a[1] = tk; a[2] = {name}_YD + k; a[3] = g; r[0] = zb;
+    if ({step_n}(a, r, iw, ws, 0)) return 1;
+    tmp = za; za = zb; zb = tmp;
+  }}
+  a[0] = za; a[1] = g;
+  for (k = 0; k < {nout}; ++k) r[k] = res[k];
+  return {fin_n}(a, r, iw, ws, 0);
+}}
+""")
+    return "\n".join(lines)
+
+
+@lru_cache(maxsize=None)
+def kernel(spec: KernelSpec, compiled: bool = True) -> ca.Function:
+    """The kernel of ``spec`` as a Function of the gains ``g``: compiled and cached, else the VM."""
+    if compiled:
+        compiler = find_compiler()
+        if compiler is None:
+            STATS.fallbacks += 1
+            _say_once("no-compiler", "no C compiler found ($CC, gcc, cc): using CasADi's virtual machine "
+                                     "(correct, about 10x slower)")
+        else:
+            try:
+                path = build_shared(spec.label, kernel_source(spec), compiler)
+                return ca.external(spec.label, str(path))
+            except (RuntimeError, OSError) as exc:
+                STATS.fallbacks += 1
+                _say_once(f"failed-{spec.label}", f"compiling {spec.label} failed ({str(exc)[:200]}); "
+                                                  "using CasADi's virtual machine")
+    return vm_kernel(spec)

@@ -1,0 +1,400 @@
+"""``python -m tuning.verify``: a verdict on the paper's claims, with the evidence.
+
+Regenerates ``REPORT.md``, ``verification.json`` (every number of the report) and the figures
+under ``figures/`` in ``--out`` (default ``results/``). It reuses ``tuned_gains.json`` there when
+its settings match (scenario ``paper``, sampled, rk, the same horizon), otherwise it runs the
+tuning itself (``tuning.optimize``). ``--quick`` uses a 1 s horizon and small grids (smoke
+tests). Exit status: 0 done; 2 bad input (one line, nothing written); 1 internal failure.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import sys
+import time
+import traceback
+from dataclasses import replace
+
+import casadi
+import numpy as np
+
+from ehss_sym.cli import debug_enabled
+from ehss_sym.errors import InputError
+from ehss_sym.gains import ADRCGains, PDGains, gains_dict, gains_vector, make_gains
+from ehss_sym.io import OneLineArgumentParser, json_text, one_line, write_atomic
+from ehss_sym.linearize import spectral_radius
+from ehss_sym.plant import parameter_vector
+from ehss_sym.scenario import preset
+from ehss_sym.simulation import initial_loop_state, loop_config, simulate
+
+from . import figures, optimize
+from .bandwidth import adrc_from_bandwidths, bandwidths_of
+from .limits import stroke_bound_closed_form, stroke_bound_samples
+from .table2 import b0_scan, plant_input_gains, table2_runs
+from .zn import oscillation_growth, ultimate_gain, zn_pd_gains
+
+PROG = "verify"
+PAPER = {"adrc_mae_mm": 12.37, "pd_mae_mm": 12.58, "adrc_lag_ms": 1.0, "pd_lag_ms": 2.0, "pd_Kp": 2.0, "pd_Kd": 0.06}
+MAE_RTOL = 0.10
+"""A measured MAE within 10 % of the paper's counts as reproduced."""
+LAG_ATOL_MS = 0.5
+"""A measured lag within half a sample (0.5 ms) of the paper's counts as reproduced."""
+GAIN_RTOL = 0.20
+"""Ziegler-Nichols gains within 20 % of the paper's count as reproduced."""
+EXPLANATORY = ("reduced", "long-stroke")
+
+
+def build_parser() -> OneLineArgumentParser:
+    p = OneLineArgumentParser(prog=PROG, usage="python -m tuning.verify [--quick] [--out DIR] [--quiet]",
+                              allow_abbrev=False,
+                              description="Check the paper's claims on the model of SPEC.md and write the report.")
+    p.add_argument("--quick", action="store_true", help="1 s horizon, small grids (smoke test)")
+    p.add_argument("--out", default="results", metavar="DIR", help="output directory (default: results/)")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    return p
+
+
+def _num(x):
+    return None if x is None or (isinstance(x, float) and not math.isfinite(x)) else x
+
+
+def run_summary(r) -> dict:
+    m = r.metrics
+    return {"status": r.status, "stop_time_s": r.domain.stop_time_s, "mae_mm": m.mae_mm,
+            "steady_mae_mm": m.steady_mae_mm, "lag_ms": m.lag_ms, "max_abs_current": m.max_abs_current,
+            "event": None if r.domain.event is None else r.domain.event.message}
+
+
+def radius(sc, controller: str, gains) -> float:
+    cfg = loop_config(sc, controller, "sampled", "rk", 4, 1e-8, 1e-10)
+    return spectral_radius(cfg, initial_loop_state(sc, cfg), gains_vector(gains), parameter_vector(sc))
+
+
+def gain_set_runs(sc, sets: dict) -> tuple[dict, dict]:
+    """Each named (controller, gains) in both modes with CVODES; returns (numbers, sampled results)."""
+    numbers, results = {}, {}
+    for name, (ctrl, g) in sets.items():
+        entry = {"controller": ctrl, "gains": gains_dict(g), "spectral_radius": radius(sc, ctrl, g)}
+        for mode in ("sampled", "continuous"):
+            r = simulate(sc, ctrl, g, mode)
+            entry[mode] = run_summary(r)
+            if mode == "sampled":
+                results[name] = r
+        numbers[name] = entry
+    return numbers, results
+
+
+def load_tuned(out: str, horizon: float, quick: bool, quiet: bool, log) -> dict:
+    path = os.path.join(out, "tuned_gains.json")
+    want = {"scenario": "paper", "mode": "sampled", "integrator": "rk", "horizon_s": horizon}
+    if os.path.isfile(path):
+        with open(path, encoding="utf-8") as fh:
+            report = json.load(fh)
+        have = {k: report.get("settings", {}).get(k) for k in want}
+        if have == want and set(report["settings"].get("controllers", [])) == {"pd", "adrc"}:
+            log(f"reusing {path} (settings {want})")
+            return report
+        log(f"{path} has settings {have}, not {want}: tuning again")
+    argv = ["--out", out, "--horizon", str(horizon)] + (["--starts", "2", "--max-iter", "20"] if quick else [])
+    code = optimize.main(argv + (["--quiet"] if quiet else []))
+    if code != 0:
+        raise RuntimeError(f"tuning failed with exit status {code}")
+    with open(path, encoding="utf-8") as fh:
+        return json.load(fh)
+
+
+def tuned_gains(report: dict, controller: str):
+    entry = next((s for s in report["gain_sets"] if s["controller"] == controller and s["label"] == "tuned"), None)
+    return None if entry is None else make_gains(controller, entry["gains"])
+
+
+def ziegler_nichols(sc) -> dict:
+    ug = ultimate_gain(sc)
+    zn = zn_pd_gains(ug.Ku, ug.Tu)
+    r = simulate(sc, "pd", zn)
+    return {"Ku": ug.Ku, "Tu_s": ug.Tu, "y_eq_m": ug.y_eq, "zn_gains": zn,
+            "growth_at_0.95Ku": oscillation_growth(sc, 0.95 * ug.Ku, ug),
+            "growth_at_1.05Ku": oscillation_growth(sc, 1.05 * ug.Ku, ug),
+            "zn_run": run_summary(r), "zn_spectral_radius": radius(sc, "pd", PDGains(**zn))}
+
+
+def landscape_grid(sc, w_o, w_c) -> dict:
+    """MAE and status of the bandwidth family (w_td = 1000, b0 = 1) over the grid (rk, sampled)."""
+    mae = np.full((len(w_o), len(w_c)), np.nan)
+    status = [["" for _ in w_c] for _ in w_o]
+    for a, wo in enumerate(w_o):
+        for b, wc in enumerate(w_c):
+            r = simulate(sc, "adrc", adrc_from_bandwidths(wo, wc), integrator="rk")
+            status[a][b] = r.status
+            mae[a, b] = r.metrics.mae_mm if r.metrics.mae_mm is not None else np.nan
+    return {"w_o": list(map(float, w_o)), "w_c": list(map(float, w_c)),
+            "mae_mm": [[_num(float(v)) for v in row] for row in mae], "status": status}
+
+
+def verdict_mae(paper: float, runs: list[dict]) -> tuple[str, str]:
+    ok = [r for r in runs if r["status"] == "ok" and r["mae_mm"] is not None]
+    if not ok:
+        return "not reproduced", "the run does not stay in the model's domain (" + \
+            "; ".join(f"{r['status']} at {r['stop_time_s']} s" for r in runs) + ")"
+    if all(abs(r["mae_mm"] - paper) <= MAE_RTOL * paper for r in ok):
+        return "reproduced", f"within {MAE_RTOL:.0%} of {paper} mm"
+    return "not reproduced", "measured " + ", ".join(f"{r['mae_mm']:.2f} mm" for r in ok) + f" vs {paper} mm"
+
+
+def verdict_lag(paper: float, runs: list[dict]) -> tuple[str, str]:
+    ok = [r for r in runs if r["lag_ms"] is not None]
+    if not ok:
+        return "not reproduced", "no lag: the run stops before the last whole period (" + \
+            "; ".join(f"{r['status']} at {r['stop_time_s']} s" for r in runs) + ")"
+    if all(abs(r["lag_ms"] - paper) <= LAG_ATOL_MS for r in ok):
+        return "reproduced", f"within {LAG_ATOL_MS} ms of {paper} ms"
+    return "not reproduced", "measured " + ", ".join(f"{r['lag_ms']:.2f} ms" for r in ok) + f" vs {paper} ms"
+
+
+def claims(sets: dict, zn: dict, table2: dict) -> list[dict]:
+    pd, adrc = sets["PD paper"], sets["Table II"]
+    pd_runs, adrc_runs = [pd["sampled"], pd["continuous"]], [adrc["sampled"], adrc["continuous"]]
+
+    def measured(runs, key, unit):
+        return "; ".join(f"{m}: {_fmt(r[key])} {unit} ({r['status']})" for m, r in zip(("sampled", "continuous"), runs))
+
+    rows = []
+    v, why = verdict_mae(PAPER["adrc_mae_mm"], adrc_runs)
+    rows.append({"claim": "ADRC MAE", "paper": "12.37 mm", "measured": measured(adrc_runs, "mae_mm", "mm"),
+                 "verdict": v, "reason": why, "evidence": "Table II section; fig5_tracking.png"})
+    v, why = verdict_mae(PAPER["pd_mae_mm"], pd_runs)
+    rows.append({"claim": "PD MAE", "paper": "12.58 mm", "measured": measured(pd_runs, "mae_mm", "mm"),
+                 "verdict": v, "reason": why, "evidence": "PD section; fig5_tracking.png, fig6_error.png"})
+    v, why = verdict_lag(PAPER["adrc_lag_ms"], adrc_runs)
+    rows.append({"claim": "ADRC lag", "paper": "1 ms", "measured": measured(adrc_runs, "lag_ms", "ms"),
+                 "verdict": v, "reason": why, "evidence": "Table II section"})
+    v, why = verdict_lag(PAPER["pd_lag_ms"], pd_runs)
+    rows.append({"claim": "PD lag", "paper": "2 ms", "measured": measured(pd_runs, "lag_ms", "ms"),
+                 "verdict": v, "reason": why, "evidence": "PD section"})
+    g = zn["zn_gains"]
+    close = abs(g["Kp"] - PAPER["pd_Kp"]) <= GAIN_RTOL * PAPER["pd_Kp"] and \
+        abs(g["Kd"] - PAPER["pd_Kd"]) <= GAIN_RTOL * PAPER["pd_Kd"]
+    rows.append({"claim": "PD gains from Ziegler-Nichols", "paper": "Kp = 2, Kd = 0.06",
+                 "measured": f"Ku = {zn['Ku']:.4g} A/m, Tu = {1e3 * zn['Tu_s']:.4g} ms -> Kp = {g['Kp']:.4g}, "
+                             f"Kd = {g['Kd']:.4g}",
+                 "verdict": "reproduced" if close else "not reproduced",
+                 "reason": f"classic Z-N PD (Kp = 0.8 Ku, Kd = Kp Tu/8) on this model "
+                           f"{'agrees' if close else 'disagrees'} with the paper's gains",
+                 "evidence": "Ziegler-Nichols section"})
+    stable = table2["spectral_radius"] < 1 and all(r["status"] == "ok" for r in adrc_runs)
+    beats = stable and all(a["mae_mm"] < p["mae_mm"] for a, p in zip(adrc_runs, pd_runs))
+    rows.append({"claim": "Table II gains make the loop stable and beat PD", "paper": "yes",
+                 "measured": f"spectral radius {table2['spectral_radius']:.4f}; "
+                             + measured(adrc_runs, "stop_time_s", "s stop"),
+                 "verdict": "reproduced" if beats else "not reproduced",
+                 "reason": "the sampled loop linearised at the start is " + ("stable" if table2["spectral_radius"] < 1
+                                                                             else "unstable")
+                           + ("" if stable else "; the nonlinear run leaves the domain"),
+                 "evidence": "Table II section; fig4_eso.png"})
+    return rows
+
+
+def _fmt(x, spec=".4g") -> str:
+    return "n/a" if x is None else format(x, spec)
+
+
+def explanatory(name: str, horizon: float) -> dict:
+    sc = preset(name).with_horizon(horizon)
+    sets = {"PD paper": ("pd", PDGains()), "Table II": ("adrc", ADRCGains())}
+    numbers, results = gain_set_runs(sc, sets)
+    out = {"label": f"'{name}' is NOT the paper's model", "gain_sets": numbers}
+    if sc.has_chambers:
+        out["ziegler_nichols"] = ziegler_nichols(sc)
+        out["stroke_bound_mm"] = 1e3 * stroke_bound_closed_form(sc)
+    return out, results
+
+
+def render_report(v: dict) -> str:
+    s = v["settings"]
+    L = [f"# Verification of Yu et al. (2019) on the model of SPEC.md", ""]
+    if s["quick"]:
+        L += [f"**QUICK MODE: horizon {s['horizon_s']} s, small grids. Not the paper's set-up; smoke test only.**", ""]
+    L += [f"Generated by `python -m tuning.verify{' --quick' if s['quick'] else ''}`; every number is in "
+          "`verification.json`. Scenario `paper` (SPEC sections 1-4), CVODES unless stated.", "",
+          "## Claims", "", "| claim | paper | measured (paper scenario) | verdict | reason | evidence |",
+          "|---|---|---|---|---|---|"]
+    L += [f"| {c['claim']} | {c['paper']} | {c['measured']} | **{c['verdict']}** | {c['reason']} | {c['evidence']} |"
+          for c in v["claims"]]
+    L += ["", "## Gain sets on the paper scenario", "",
+          "| gain set | spectral radius | sampled: status, MAE [mm], lag [ms] | continuous: status, MAE [mm], lag [ms] |",
+          "|---|---|---|---|"]
+    for name, e in v["gain_sets"].items():
+        cell = [f"{e[m]['status']}{'' if e[m]['stop_time_s'] is None else ' at ' + _fmt(e[m]['stop_time_s']) + ' s'}, "
+                f"{_fmt(e[m]['mae_mm'])}, {_fmt(e[m]['lag_ms'])}" for m in ("sampled", "continuous")]
+        L.append(f"| {name} | {e['spectral_radius']:.5f} | {cell[0]} | {cell[1]} |")
+    L += ["", "MAE of a run that stopped (`invalid`/`diverged`) uses only the samples before the stop.", ""]
+    t2 = v["table2"]
+    bw = t2["bandwidths"]
+    L += ["## Table II", "",
+          f"- Structure: Gao's bandwidth parameterisation with w_o = {bw['w_o']:g} rad/s (ESO 3w, 3w^2, w^3), "
+          f"w_c = {bw['w_c']:g} rad/s (Kp = w_c^2, Kd = 2 w_c), TD critically damped at w_td = {bw['w_td']:g} rad/s "
+          f"(largest relative mismatch with the family: {bw['family_mismatch']:.1e}).",
+          f"- Stability: spectral radius of the sampled loop linearised at the initial operating point = "
+          f"{t2['spectral_radius']:.5f} ({'stable' if t2['spectral_radius'] < 1 else 'unstable'}).",
+          f"- Nonlinear runs: sampled {t2['sampled']['status']} ({t2['sampled']['event']}); continuous "
+          f"{t2['continuous']['status']} ({t2['continuous']['event']}).",
+          f"- b0 = 1 against the plant: the plant has relative degree 3 from i to y, so Eq. 15's b0 has no exact "
+          f"counterpart. At the initial state: high-frequency gain of y''' b3 = {v['plant_gains']['b3_m_per_s3_A']:.4g} "
+          f"m/(s^3 A); static velocity gain Kv = {v['plant_gains']['Kv_m_per_s_A']:.4g} m/(s A); the largest "
+          f"|acceleration/current| is {v['plant_gains']['max_accel_gain_m_per_s2_A']:.4g} m/(s^2 A) at "
+          f"{v['plant_gains']['max_accel_gain_at_rad_s']:.4g} rad/s, i.e. b0 = 1 is "
+          f"{v['plant_gains']['max_accel_gain_m_per_s2_A']:.3g} times too small there.",
+          "- b0 scan with Table II's other gains (sampled, CVODES):", "",
+          "| b0 | spectral radius | status | stop [s] |", "|---|---|---|---|"]
+    L += [f"| {r['b0']:.4g} | {r['spectral_radius']:.4f} | {r['status']} | {_fmt(r['stop_time_s'])} |"
+          for r in v["b0_scan"]]
+    stable_b0 = [r["b0"] for r in v["b0_scan"] if r["status"] == "ok" and r["spectral_radius"] < 1]
+    L += ["", f"- b0 values that make Table II's other gains stable and valid: "
+              f"{', '.join(f'{b:.4g}' for b in stable_b0) if stable_b0 else 'none in the scan'}.", ""]
+    tuned = v["gain_sets"].get("ADRC tuned")
+    if tuned:
+        L += [f"- Tuned ADRC (b0 = 1 fixed): gains {', '.join(f'{k}={x:.4g}' for k, x in tuned['gains'].items())}; "
+              f"sampled MAE {_fmt(tuned['sampled']['mae_mm'])} mm, lag {_fmt(tuned['sampled']['lag_ms'])} ms, "
+              f"status {tuned['sampled']['status']}.", ""]
+    zn = v["ziegler_nichols"]
+    L += ["## PD and Ziegler-Nichols", "",
+          f"- P-only control regulating y_d = 0 settles at y_eq = {1e3 * zn['y_eq_m']:.4g} mm (the valve feeds the "
+          "leakage), where the sampled loop is linearised.",
+          f"- Ultimate gain Ku = {zn['Ku']:.5g} A/m, period Tu = {1e3 * zn['Tu_s']:.5g} ms. Nonlinear check: velocity "
+          f"amplitude ratio (last s / second s) {zn['growth_at_0.95Ku']:.3f} at 0.95 Ku (settles) and "
+          f"{zn['growth_at_1.05Ku']:.3f} at 1.05 Ku (grows).",
+          f"- Classic Z-N PD: Kp = {zn['zn_gains']['Kp']:.4g}, Kd = {zn['zn_gains']['Kd']:.4g}; the paper's "
+          f"Kp = 2, Kd = 0.06. Z-N gains run: {zn['zn_run']['status']}, MAE {_fmt(zn['zn_run']['mae_mm'])} mm, "
+          f"lag {_fmt(zn['zn_run']['lag_ms'])} ms.",
+          f"- Tuned PD: see the gain-set table.", "",
+          "## Limits of the model", "",
+          f"- The reference amplitude pi/4 m exceeds the stroke V0/A1 = {v['stroke_m']:.6g} m. Closed form of the "
+          f"bound over whole periods: {v['stroke_bound_mm']:.5f} mm; on the sample grid: "
+          f"{v['stroke_bound_samples_mm']:.5f} mm.",
+          ] + [f"- {name}: MAE {_fmt(e['sampled']['mae_mm'])} mm = {e['sampled']['mae_mm'] / v['stroke_bound_samples_mm']:.2f}"
+               f" x the bound ({e['sampled']['status']})" for name, e in v["gain_sets"].items()
+               if e['sampled']['mae_mm'] is not None and e['sampled']['status'] == 'ok'] + [""]
+    L += ["## Explanatory scenarios (NOT the paper's model)", ""]
+    for name, e in v["explanatory"].items():
+        L += [f"### {name}: {e['label']}", "", "| gain set | spectral radius | sampled | continuous |",
+              "|---|---|---|---|"]
+        for gname, g in e["gain_sets"].items():
+            cells = [f"{g[m]['status']}, MAE {_fmt(g[m]['mae_mm'])} mm, lag {_fmt(g[m]['lag_ms'])} ms"
+                     for m in ("sampled", "continuous")]
+            L.append(f"| {gname} | {g['spectral_radius']:.5f} | {cells[0]} | {cells[1]} |")
+        if "ziegler_nichols" in e:
+            z = e["ziegler_nichols"]
+            L += ["", f"Ziegler-Nichols: Ku = {z['Ku']:.5g}, Tu = {1e3 * z['Tu_s']:.5g} ms, PD Kp = "
+                      f"{z['zn_gains']['Kp']:.4g}, Kd = {z['zn_gains']['Kd']:.4g}."]
+        L += ["", f"Figure: `figures/{name}_fig5_tracking.png`.", ""]
+    L += ["## Figures", ""] + [f"- `figures/{f}`" for f in v["figures"]] + [""]
+    L += [f"Versions: {', '.join(f'{k} {x}' for k, x in v['versions'].items())}. Wall time {v['wall_time_s']} s.", ""]
+    return "\n".join(L)
+
+
+def run(args, log) -> dict:
+    t0 = time.perf_counter()
+    horizon = 1.0 if args.quick else preset("paper").horizon
+    sc = preset("paper").with_horizon(horizon)
+    tuned_report = load_tuned(args.out, horizon, args.quick, args.quiet, log)
+    sets = {"PD paper": ("pd", PDGains()), "Table II": ("adrc", ADRCGains())}
+    for ctrl, name in (("pd", "PD tuned"), ("adrc", "ADRC tuned")):
+        g = tuned_gains(tuned_report, ctrl)
+        if g is not None:
+            sets[name] = (ctrl, g)
+    log("simulating the gain sets in both modes")
+    numbers, results = gain_set_runs(sc, sets)
+    log("Table II analysis and b0 scan")
+    t2 = table2_runs(sc)
+    scan = b0_scan(sc, np.logspace(-2, 4, 7 if args.quick else 25))
+    log("Ziegler-Nichols")
+    zn = ziegler_nichols(sc)
+    fig_dir = os.path.join(args.out, "figures")
+    os.makedirs(fig_dir, exist_ok=True)
+    log("landscape over (w_o, w_c)")
+    w_o = np.logspace(1, 3.5, 4 if args.quick else 12)
+    w_c = np.logspace(0, 2, 4 if args.quick else 12)
+    land = landscape_grid(sc, w_o, w_c)
+    marks = {"Table II": (100.0, 50.0)}
+    if "ADRC tuned" in sets:
+        bw = bandwidths_of(sets["ADRC tuned"][1])
+        marks["tuned (w_o = beta1/3, w_c = sqrt(Kp))"] = (bw["w_o"], bw["w_c"])
+    log("figures")
+    figs = []
+    adrc_runs = {k: results[k] for k in ("Table II", "ADRC tuned") if k in results}
+    figures.fig4_eso(adrc_runs, os.path.join(fig_dir, "fig4_eso.png"))
+    figures.fig5_tracking(results, os.path.join(fig_dir, "fig5_tracking.png"))
+    figures.fig6_error(results, os.path.join(fig_dir, "fig6_error.png"))
+    figures.landscape(np.array(land["w_o"]), np.array(land["w_c"]),
+                      np.array([[np.nan if x is None else x for x in row] for row in land["mae_mm"]]),
+                      land["status"], marks, os.path.join(fig_dir, "landscape.png"),
+                      "ADRC bandwidth family (w_td = 1000, b0 = 1), rk, sampled")
+    figs += ["fig4_eso.png", "fig5_tracking.png", "fig6_error.png", "landscape.png"]
+    expl = {}
+    for name in EXPLANATORY:
+        log(f"explanatory scenario '{name}'")
+        e, res = explanatory(name, horizon)
+        figures.fig5_tracking(res, os.path.join(fig_dir, f"{name}_fig5_tracking.png"))
+        figs.append(f"{name}_fig5_tracking.png")
+        expl[name] = e
+    v = {
+        "settings": {"quick": args.quick, "horizon_s": horizon, "scenario": "paper",
+                     "tuned_settings": tuned_report["settings"]},
+        "paper_values": PAPER,
+        "claims": claims(numbers, zn, t2),
+        "gain_sets": numbers,
+        "table2": t2,
+        "plant_gains": plant_input_gains(sc),
+        "b0_scan": scan,
+        "ziegler_nichols": zn,
+        "stroke_m": sc.params.stroke,
+        "stroke_bound_mm": 1e3 * stroke_bound_closed_form(sc),
+        "stroke_bound_samples_mm": 1e3 * stroke_bound_samples(sc),
+        "landscape": land,
+        "explanatory": expl,
+        "figures": figs,
+        "versions": {"python": platform.python_version(), "casadi": casadi.__version__, "numpy": np.__version__},
+    }
+    v["wall_time_s"] = round(time.perf_counter() - t0, 1)
+    return v
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:
+        return exc.code if isinstance(exc.code, int) else 2
+
+    def log(msg: str) -> None:
+        if not args.quiet:
+            print(msg, flush=True)
+
+    try:
+        if not os.path.isdir(args.out):
+            raise InputError(f"--out {args.out!r} is not an existing directory")
+        if not os.access(args.out, os.W_OK | os.X_OK):
+            raise InputError(f"--out {args.out!r} is not writable")
+        v = run(args, log)
+        report, data = render_report(v), json_text(v)  # both built before either file is replaced
+        write_atomic(os.path.join(args.out, "verification.json"), data)
+        write_atomic(os.path.join(args.out, "REPORT.md"), report)
+        log(f"wrote {os.path.join(args.out, 'REPORT.md')}, verification.json and {len(v['figures'])} figures")
+    except InputError as exc:
+        print(f"{PROG}: error: {one_line(exc)}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{PROG}: error: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001 - the command's last line of defence
+        if debug_enabled():
+            traceback.print_exc(file=sys.stderr)
+        print(f"{PROG}: internal error: {type(exc).__name__}: {one_line(exc)[:300]}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
