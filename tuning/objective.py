@@ -10,6 +10,10 @@ never by finite differences):
 - constraints ``c(theta) <= 0``: the extremes of P1 and P2 over the horizon within [Pr, Ps]
   (normalised by Ps - Pr; dropped with ``allow_pressure_excursions``) and |y| below the
   stroke V0/A1 (normalised by it), i.e. the validity domain of SPEC section 2.
+
+With the ``rk`` integrator all of it comes from one fast-path kernel (``ehss_sym.fastpath``):
+one pass over the horizon carrying the loop state, its sensitivities to the free gains and the
+running sums and extremes, compiled to C and cached on disk.
 """
 from __future__ import annotations
 
@@ -24,16 +28,18 @@ import casadi as ca
 import numpy as np
 
 from ehss_sym.closedloop import LoopConfig, closed_loop, sample_times
+from ehss_sym.fastpath import CONSTRAINT_NAMES, EPS_M as FAST_EPS_M, KernelSpec, kernel
 from ehss_sym.gains import GAIN_NAMES, gains_vector
 from ehss_sym.plant import parameter_vector
 from ehss_sym.scenario import Scenario
 from ehss_sym.simulation import initial_loop_state
 
-EPS_M = 1e-4
-"""Smoothing of |e| [m]: sqrt(e^2 + eps^2) - |e| <= eps = 0.1 mm per sample, small against MAEs of tens of mm."""
+EPS_M = FAST_EPS_M
+"""Smoothing of |e| [m]: sqrt(e^2 + eps^2) - |e| <= eps = 0.1 mm per sample, small against MAEs of tens of mm
+(defined once, in ``ehss_sym.fastpath``, whose kernel computes the surrogate)."""
 
 def jit_options() -> dict:
-    """CasADi options to compile a Function with the system C compiler, or {} if there is none.
+    """CasADi JIT options (system C compiler) for the ``cvodes`` objective, or {} if there is none.
 
     Sources and objects go to a private temporary directory, never to the working directory.
     """
@@ -61,7 +67,8 @@ class TuningProblem:
     """Gains at theta = 0 (every gain of the controller, in its order)."""
     allow_pressure_excursions: bool = False
     compiled: bool = True
-    """Compile the objective and its derivatives to C (JIT) when a compiler exists (about 8x faster)."""
+    """Compile the objective and its derivatives to C when a compiler exists (cached on disk, see
+    ``ehss_sym.fastpath``; the VM otherwise)."""
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -84,18 +91,49 @@ class TuningProblem:
         g = gains if isinstance(gains, (list, tuple, np.ndarray)) else gains_vector(gains)
         return np.array([np.log(g[self.names.index(n)] / self.nominal[self.names.index(n)]) for n in self.free])
 
+    @property
+    def fast(self) -> bool:
+        """True when the fast path (``ehss_sym.fastpath``: one flat sample kernel with forward
+        sensitivities, compiled C or the VM) serves this problem: every fixed-step ``rk`` loop."""
+        return self.cfg.integrator == "rk"
+
     @cached_property
-    def functions(self) -> ca.Function:
-        """``tuning_eval(theta) -> (J, c, dJ, dc)``: objective [mm], constraints and their derivatives."""
-        sc, cfg = self.scenario, self.cfg
-        theta = ca.MX.sym("theta", len(self.free))
+    def kernel_spec(self) -> KernelSpec:
+        """The fast-path kernel: objective kind, sensitivities w.r.t. the free gains."""
+        return KernelSpec(self.scenario, self.cfg, "objective", tuple(self.names.index(n) for n in self.free))
+
+    def gains_expression(self, theta):
+        """All gains (controller order) as an expression of theta: nominal * exp(theta) where free."""
         g_parts = []
         for j, name in enumerate(self.names):
             if name in self.free:
                 g_parts.append(self.nominal[j] * ca.exp(theta[self.free.index(name)]))
             else:
                 g_parts.append(ca.MX(self.nominal[j]))
-        g = ca.vertcat(*g_parts)
+        return ca.vertcat(*g_parts)
+
+    @cached_property
+    def functions(self) -> ca.Function:
+        """``tuning_eval(theta) -> (J, c, dJ, dc)``: objective [mm], constraints and their derivatives.
+
+        ``rk``: the fast-path kernel gives J, c and their derivatives in the gains (forward
+        sensitivities carried through the fold, compiled and cached when ``compiled`` and a C
+        compiler exists); the chain rule to theta (dg/dtheta = g) is applied here.
+        ``cvodes``: CasADi AD through the ``closed_loop`` Function (CVODES sensitivities).
+        """
+        theta = ca.MX.sym("theta", len(self.free))
+        g = self.gains_expression(theta)
+        rows = [CONSTRAINT_NAMES.index(n) for n in self.constraint_names]
+        if self.fast:
+            out = kernel(self.kernel_spec, self.compiled)(g=g)
+            g_free = ca.vertcat(*[g[self.names.index(n)] for n in self.free])
+            dJ = out["dJ"].T * g_free
+            dc = out["dc"][rows, :] * ca.repmat(g_free.T, len(rows), 1)
+            f = ca.Function("tuning_eval", [theta], [out["J"], out["c"][rows], dJ, dc],
+                            ["theta"], ["J", "c", "dJ", "dc"])
+            assert not f.has_free()
+            return f
+        sc, cfg = self.scenario, self.cfg
         X0 = initial_loop_state(sc, cfg)
         X, _ = closed_loop(cfg)(X0, g, parameter_vector(sc))
         t = sample_times(cfg)[1:]
@@ -104,11 +142,10 @@ class TuningProblem:
         J = 1e3 * ca.sum2(ca.sqrt(e**2 + EPS_M**2)) / cfg.n_samples
         par = sc.params
         s, span = par.stroke, par.Ps - par.Pr
-        cons = [(ca.mmax(X[0, :]) - s) / s, (-ca.mmin(X[0, :]) - s) / s]
-        if not self.allow_pressure_excursions:
-            cons += [(ca.mmax(X[2, :]) - par.Ps) / span, (par.Pr - ca.mmin(X[2, :])) / span,
-                     (ca.mmax(X[3, :]) - par.Ps) / span, (par.Pr - ca.mmin(X[3, :])) / span]
-        c = ca.vertcat(*cons)
+        cons = [(ca.mmax(X[0, :]) - s) / s, (-ca.mmin(X[0, :]) - s) / s,
+                (ca.mmax(X[2, :]) - par.Ps) / span, (par.Pr - ca.mmin(X[2, :])) / span,
+                (ca.mmax(X[3, :]) - par.Ps) / span, (par.Pr - ca.mmin(X[3, :])) / span]
+        c = ca.vertcat(*[cons[k] for k in rows])
         f = ca.Function("tuning_eval", [theta], [J, c, ca.gradient(J, theta), ca.jacobian(c, theta)],
                         ["theta"], ["J", "c", "dJ", "dc"], jit_options() if self.compiled else {})
         assert not f.has_free()
