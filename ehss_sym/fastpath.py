@@ -293,7 +293,8 @@ def kernel_functions(spec: KernelSpec) -> tuple[ca.Function, ca.Function, np.nda
         finite = ca.SX(1)
         for k in range(nx):
             finite = ca.logic_and(finite, ca.fabs(Xn[k]) < np.inf)
-        good = ca.logic_and(alive > 0, ca.logic_and(finite, ca.fabs(Xn[0]) < par.stroke))
+        stroke = par.stroke if getattr(sc, "has_chambers", True) else np.inf  # the reduced plant has none
+        good = ca.logic_and(alive > 0, ca.logic_and(finite, ca.fabs(Xn[0]) < stroke))
         stopping = ca.logic_and(alive > 0, ca.logic_not(good))
         new_ext = _extreme_update(ext, [Xn[0], Xn[2], Xn[3]])
         Zn = ca.vertcat(Xn, Jsum + ca.sqrt(e**2 + EPS_M**2), abs_sum + ca.if_else(good, ca.fabs(e), 0),
@@ -327,8 +328,8 @@ def vm_kernel(spec: KernelSpec) -> ca.Function:
     tk = ca.DM(sample_times(cfg)[:-1]).T
     yd = ca.DM(reference_samples(spec)).T
     Zall = step.mapaccum("all_samples", cfg.n_samples)(ca.DM(Z0), tk, yd, g)
-    outs = finish(Zall[:, -1], g)
-    f = ca.Function(spec.label, [g], list(outs), ["g"], finish.name_out())
+    outs = finish.call([Zall[:, -1], g])
+    f = ca.Function(spec.label, [g], outs, ["g"], finish.name_out())
     assert not f.has_free()
     return f
 

@@ -132,7 +132,9 @@ def run(args, prep, log) -> dict:
                                 compiled=not args.no_compile)
         log(f"[{ctrl}] building the objective and its exact derivatives (free gains: {', '.join(free)})")
         problem.functions
-        starts = make_starts(ctrl, paper, args.starts, args.seed)
+        # rk problems screen a seeded pool of random draws in one batch (ehss_sym.batch)
+        starts = make_starts(ctrl, paper, args.starts, args.seed,
+                             problem=problem if args.integrator == "rk" else None)
         result = multistart(problem, starts, args.max_iter, log)
         starts_out[ctrl] = [r.as_dict(ctrl) for r in result.records]
         flags += [f"{ctrl}: {f}" for f in result.flags]

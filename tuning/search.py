@@ -10,7 +10,8 @@ after 4 iterations) and trust-constr (its barrier stalled at 247 mm from a feasi
 non-finite is given a large objective and violated constraints, so the step is rejected.
 
 Starts: the paper's gains, a small grid of the bandwidth family (ADRC) or of (Kp, Kd/Kp)
-(PD), and seeded random draws. Every start is recorded; the winner is the feasible result
+(PD), and seeded random draws, optionally pre-screened in one batch of many candidates
+(``make_starts(..., problem=...)``). Every start is recorded; the winner is the feasible result
 (exact re-simulation inside the domain) with the lowest exact MAE that also passes the
 trust check (the other integrator at tight tolerance agrees).
 """
@@ -23,6 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.optimize as so
 
+from ehss_sym.batch import batch_metrics
 from ehss_sym.gains import GAIN_NAMES, gains_dict, gains_from_vector
 from ehss_sym.simulation import simulate
 
@@ -91,8 +93,30 @@ class SearchResult:
     flags: list[str] = field(default_factory=list)
 
 
-def make_starts(controller: str, paper: list[float], n_starts: int, seed: int) -> list[Start]:
-    """The paper's gains, then grid points, then seeded random draws: ``n_starts`` in all."""
+PRESCREEN_POOL = 256
+"""Random candidates screened in one batch per random start slot group (``make_starts`` with a problem)."""
+
+
+def _random_gains(controller: str, paper: list[float], rng: np.random.Generator) -> list[float]:
+    """One seeded random draw: PD log-uniform (Kp, Kd/Kp); ADRC the bandwidth family, perturbed."""
+    names = GAIN_NAMES[controller]
+    if controller == "pd":
+        kp = 10 ** rng.uniform(0, 2)
+        return [kp, kp * 10 ** rng.uniform(-2, -0.3)]
+    w_o, w_c, w_td = 10 ** rng.uniform(1.5, 3), 10 ** rng.uniform(0, 1.3), 10 ** rng.uniform(2, 3.5)
+    base = gains_dict(adrc_from_bandwidths(w_o, w_c, w_td, paper[names.index("b0")]))
+    return [v if n == "b0" else v * math.exp(rng.normal(0, 0.3)) for n, v in base.items()]
+
+
+def make_starts(controller: str, paper: list[float], n_starts: int, seed: int, problem: TuningProblem | None = None,
+                pool: int = PRESCREEN_POOL) -> list[Start]:
+    """The paper's gains, then grid points, then seeded random draws: ``n_starts`` in all.
+
+    With ``problem`` (an ``rk`` tuning problem) the random starts are screened: ``pool`` seeded
+    draws are evaluated in one batch (``ehss_sym.batch``, all cores) and the feasible ones with
+    the lowest exact MAE become the starts (then plain draws if too few are feasible). The same
+    seed gives the same starts, whatever the number of threads.
+    """
     starts = [Start("paper", list(paper))]
     names = GAIN_NAMES[controller]
     if controller == "pd":
@@ -104,17 +128,17 @@ def make_starts(controller: str, paper: list[float], n_starts: int, seed: int) -
         starts += [Start(f"grid w_o={w_o:g} w_c={w_c:g}",
                          list(gains_dict(adrc_from_bandwidths(w_o, w_c, 1000.0, b0)).values())) for w_o, w_c in grid]
     rng = np.random.default_rng(seed)
+    n_random = n_starts - len(starts)
+    if n_random > 0 and problem is not None and problem.fast and pool > 0:
+        draws = [_random_gains(controller, paper, rng) for _ in range(pool)]
+        res = batch_metrics(problem.scenario, controller, draws, cfg=problem.cfg, compiled=problem.compiled)
+        for j in res.best_feasible(problem.allow_pressure_excursions)[:n_random]:
+            starts.append(Start(f"screened {len(starts) - 4} (draw {j + 1} of {pool}, MAE {res.mae_mm[j]:.4f} mm)",
+                                draws[j]))
     k = 0
     while len(starts) < n_starts:
         k += 1
-        if controller == "pd":
-            kp = 10 ** rng.uniform(0, 2)
-            g = [kp, kp * 10 ** rng.uniform(-2, -0.3)]
-        else:
-            w_o, w_c, w_td = 10 ** rng.uniform(1.5, 3), 10 ** rng.uniform(0, 1.3), 10 ** rng.uniform(2, 3.5)
-            base = gains_dict(adrc_from_bandwidths(w_o, w_c, w_td, paper[names.index("b0")]))
-            g = [v if n == "b0" else v * math.exp(rng.normal(0, 0.3)) for n, v in base.items()]
-        starts.append(Start(f"random {k}", g))
+        starts.append(Start(f"random {k}", _random_gains(controller, paper, rng)))
     return starts[:n_starts]
 
 

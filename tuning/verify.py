@@ -20,6 +20,7 @@ from dataclasses import replace
 import casadi
 import numpy as np
 
+from ehss_sym.batch import batch_metrics
 from ehss_sym.cli import debug_enabled
 from ehss_sym.errors import InputError
 from ehss_sym.gains import ADRCGains, PDGains, gains_dict, gains_vector, make_gains
@@ -121,16 +122,14 @@ def ziegler_nichols(sc) -> dict:
 
 
 def landscape_grid(sc, w_o, w_c) -> dict:
-    """MAE and status of the bandwidth family (w_td = 1000, b0 = 1) over the grid (rk, sampled)."""
-    mae = np.full((len(w_o), len(w_c)), np.nan)
-    status = [["" for _ in w_c] for _ in w_o]
-    for a, wo in enumerate(w_o):
-        for b, wc in enumerate(w_c):
-            r = simulate(sc, "adrc", adrc_from_bandwidths(wo, wc), integrator="rk")
-            status[a][b] = r.status
-            mae[a, b] = r.metrics.mae_mm if r.metrics.mae_mm is not None else np.nan
+    """MAE and status of the bandwidth family (w_td = 1000, b0 = 1) over the grid (rk, sampled),
+    every grid point in one batch (``ehss_sym.batch``)."""
+    points = [(wo, wc) for wo in w_o for wc in w_c]
+    res = batch_metrics(sc, "adrc", [adrc_from_bandwidths(wo, wc) for wo, wc in points])
+    n = len(w_c)
     return {"w_o": list(map(float, w_o)), "w_c": list(map(float, w_c)),
-            "mae_mm": [[_num(float(v)) for v in row] for row in mae], "status": status}
+            "mae_mm": [list(res.mae_mm[a * n:(a + 1) * n]) for a in range(len(w_o))],
+            "status": [list(res.status[a * n:(a + 1) * n]) for a in range(len(w_o))]}
 
 
 def verdict_mae(paper: float, runs: list[dict]) -> tuple[str, str]:

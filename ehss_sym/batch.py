@@ -1,0 +1,122 @@
+"""Many gain sets at once: MAE, surrogate, extremes and status without trajectories.
+
+``batch_metrics(scenario, controller, gains)`` evaluates the fast-path ``metrics`` kernel
+(``ehss_sym.fastpath``) over the columns of a gain matrix with ``Function.map`` and the
+``thread`` parallelisation over the machine's cores. Each run gives what ``simulate`` gives
+for MAE and status (R8): ``invalid`` (|y| reached the stroke V0/A1: the MAE covers the samples
+before) or ``diverged`` (a non-finite state) stop the sums; ``left_domain`` when a pressure
+left [Pr, Ps] over the valid samples; else ``ok``. No NaN is returned as a number (None).
+Only the fixed-step ``rk`` integrator is batched (CVODES cannot be expanded into the kernel).
+"""
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from functools import lru_cache
+
+import casadi as ca
+import numpy as np
+
+from .closedloop import LoopConfig
+from .errors import InputError
+from .fastpath import METRIC_NAMES, KernelSpec, kernel
+from .gains import GAIN_NAMES, check_controller, gains_vector
+from .integrators import DEFAULT_SUBSTEPS
+from .scenario import Scenario
+from .simulation import loop_config, resolve_scenario
+
+
+def default_threads() -> int:
+    """Cores available to this process (``sched_getaffinity``, else ``cpu_count``)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:
+        return max(1, os.cpu_count() or 1)
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """One row per gain set (the input order)."""
+
+    controller: str
+    gains: np.ndarray
+    """Gain sets, one per row, in the controller's gain order."""
+    mae_mm: tuple[float | None, ...]
+    """Exact MAE over the valid samples [mm] (None if there is none)."""
+    surrogate_mm: tuple[float | None, ...]
+    """Smooth MAE surrogate of the tuning objective over all N samples [mm] (None if non-finite)."""
+    status: tuple[str, ...]
+    """``ok``, ``left_domain``, ``invalid`` or ``diverged`` (R8)."""
+    n_valid: tuple[int, ...]
+    """Samples t_1.. used by the MAE (N for a finished run)."""
+    extremes: np.ndarray
+    """Rows: (y_max, y_min, P1_max, P1_min, P2_max, P2_min) over the valid samples and t_0 [m, Pa]."""
+
+    def __len__(self) -> int:
+        return len(self.status)
+
+    def best_feasible(self, allow_pressure_excursions: bool = False) -> list[int]:
+        """Indices of the runs with status ``ok`` (or ``left_domain`` if allowed), lowest MAE first."""
+        ok = {"ok", "left_domain"} if allow_pressure_excursions else {"ok"}
+        idx = [k for k, s in enumerate(self.status) if s in ok and self.mae_mm[k] is not None]
+        return sorted(idx, key=lambda k: (self.mae_mm[k], k))
+
+
+@lru_cache(maxsize=64)
+def batch_function(spec: KernelSpec, n: int, threads: int, compiled: bool = True) -> ca.Function:
+    """``metrics`` kernel mapped over n gain columns with ``threads`` threads."""
+    f = kernel(spec, compiled)
+    if n == 1:
+        return f
+    return f.map(n, "thread", threads) if threads > 1 else f.map(n, "serial")
+
+
+def _num(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def batch_metrics(scenario="paper", controller: str = "pd", gains=None, mode: str = "sampled",
+                  substeps: int = DEFAULT_SUBSTEPS, horizon: float | None = None, threads: int | None = None,
+                  compiled: bool = True, cfg: LoopConfig | None = None) -> BatchResult:
+    """Evaluate many gain sets of ``controller`` (rows of ``gains``, or gains dataclasses) at once.
+
+    ``threads``: default all cores. ``cfg`` overrides mode/substeps (it must be an ``rk`` loop of
+    the scenario's horizon). The integrator is RK4 with ``substeps`` steps per sample.
+    """
+    check_controller(controller)
+    sc = resolve_scenario(scenario, horizon)
+    rows = [gains_vector(g) if not isinstance(g, (list, tuple, np.ndarray)) else list(g) for g in gains]
+    G = np.asarray(rows, float)
+    ng = len(GAIN_NAMES[controller])
+    if G.ndim != 2 or G.shape[1] != ng or len(G) == 0:
+        raise InputError(f"gains must be a non-empty list of {ng}-vectors for {controller}, got shape {G.shape}")
+    if not np.all(np.isfinite(G)):
+        raise InputError("every gain must be finite")
+    if cfg is None:
+        cfg = loop_config(sc, controller, mode, "rk", substeps, 1e-8, 1e-10)
+    spec = KernelSpec(sc, cfg, "metrics")
+    threads = default_threads() if threads is None else max(1, int(threads))
+    f = batch_function(spec, len(G), min(threads, len(G)), compiled)
+    stats = np.array(f(G.T)).reshape(len(METRIC_NAMES), len(G))
+    col = {name: stats[k] for k, name in enumerate(METRIC_NAMES)}
+    par = sc.params
+    mae, sur, status, n_valid = [], [], [], []
+    for k in range(len(G)):
+        n = int(col["n_valid"][k])
+        reason = int(col["stop_reason"][k])
+        if reason == 2:
+            s = "diverged"
+        elif reason == 1:
+            s = "invalid"
+        elif (col["P1_min"][k] < par.Pr or col["P1_max"][k] > par.Ps or col["P2_min"][k] < par.Pr
+              or col["P2_max"][k] > par.Ps):
+            s = "left_domain"
+        else:
+            s = "ok"
+        status.append(s)
+        n_valid.append(n)
+        mae.append(_num(1e3 * col["abs_err_sum_m"][k] / n) if n > 0 else None)
+        sur.append(_num(col["J_mm"][k]))
+    ext = np.vstack([col[n] for n in ("y_max", "y_min", "P1_max", "P1_min", "P2_max", "P2_min")]).T
+    return BatchResult(controller, G, tuple(mae), tuple(sur), tuple(status), tuple(n_valid), ext)
