@@ -31,7 +31,6 @@ import scipy
 from ehss_sym import fastpath
 from ehss_sym.batch import batch_metrics, batch_function, default_threads
 from ehss_sym.fastpath import KernelSpec, kernel
-from ehss_sym.gains import default_gains, gains_vector
 from ehss_sym.simulation import loop_config, resolve_scenario
 
 from . import scipy_loop

@@ -23,7 +23,6 @@ from .errors import InputError
 from .fastpath import METRIC_NAMES, KernelSpec, kernel
 from .gains import GAIN_NAMES, check_controller, gains_vector
 from .integrators import DEFAULT_SUBSTEPS
-from .scenario import Scenario
 from .simulation import loop_config, resolve_scenario
 
 
@@ -94,7 +93,7 @@ def batch_metrics(scenario="paper", controller: str = "pd", gains=None, mode: st
     if not np.all(np.isfinite(G)):
         raise InputError("every gain must be finite")
     if cfg is None:
-        cfg = loop_config(sc, controller, mode, "rk", substeps, 1e-8, 1e-10)
+        cfg = loop_config(sc, controller, mode, "rk", substeps)
     spec = KernelSpec(sc, cfg, "metrics")
     threads = default_threads() if threads is None else max(1, int(threads))
     f = batch_function(spec, len(G), min(threads, len(G)), compiled)

@@ -46,6 +46,17 @@ def spectral_radius(cfg: LoopConfig, X0, g, p) -> float:
     return float(np.max(np.abs(np.linalg.eigvals(J))))
 
 
+def loop_spectral_radius(scenario, controller: str, gains, substeps: int | None = None) -> float:
+    """Spectral radius of the sampled loop of ``scenario`` at its initial operating point (RK4)."""
+    from .gains import gains_vector
+    from .plant import parameter_vector
+    from .simulation import initial_loop_state, loop_config
+
+    cfg = loop_config(scenario, controller, "sampled", "rk", *(() if substeps is None else (substeps,)))
+    g = gains if isinstance(gains, (list, tuple, np.ndarray)) else gains_vector(gains)
+    return spectral_radius(cfg, initial_loop_state(scenario, cfg), list(g), parameter_vector(scenario))
+
+
 def sample_equilibrium(cfg: LoopConfig, X_guess, g, p) -> np.ndarray:
     """A fixed point X = loop_sample(X, 0, g, p) by Newton's method (time-invariant p only:
     zero reference and disturbance amplitudes)."""

@@ -5,14 +5,13 @@ The Python API for notebooks and the engine of ``python -m ehss_sym.simulate``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields, is_dataclass
+from dataclasses import dataclass, field, is_dataclass
 
-import casadi as ca
 import numpy as np
 
 from .closedloop import LoopConfig, closed_loop, loop_sample, sample_times
 from .controllers import initial_controller_state
-from .domain import DomainEvent, DomainReport, check_domain
+from .domain import DomainReport, check_domain
 from .errors import InputError
 from .gains import GAIN_CLASSES, check_controller, gains_dict, gains_vector, make_gains
 from .io import captured_output
@@ -176,8 +175,9 @@ def resolve_gains(controller: str, gains):
     raise InputError(f"gains for {controller} must be a dict or {GAIN_CLASSES[controller].__name__}, got {gains!r}")
 
 
-def loop_config(scenario: Scenario, controller: str, mode: str, integrator: str, substeps: int, rtol: float,
-                atol: float) -> LoopConfig:
+def loop_config(scenario: Scenario, controller: str, mode: str = "sampled", integrator: str = "rk",
+                substeps: int = DEFAULT_SUBSTEPS, rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL) -> LoopConfig:
+    """The closed-loop structure for ``scenario`` (its Ts, N and plant) and the given options."""
     return LoopConfig(controller, mode, integrator, scenario.Ts, scenario.n_samples, substeps, rtol, atol,
                       scenario.plant)
 

@@ -9,9 +9,7 @@ Horizons are short (0.05-0.2 s) and the compiled kernels few, so the cold-cache 
 """
 from __future__ import annotations
 
-import os
 
-import casadi as ca
 import numpy as np
 import pytest
 

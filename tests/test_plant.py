@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from ehss_sym import PlantParameters, Scenario
-from ehss_sym.plant import P_NAMES, parameter_vector, plant_ode
+from ehss_sym.plant import parameter_vector, plant_ode
 
 # Table I, typed by hand from SPEC.md
 m, A1, A2, V0, beta, Ct = 7.0, 1.77e-4, 1.57e-4, 1.15e-4, 2e7, 8e-12

@@ -42,7 +42,9 @@ def test_short_pd_tuning_lowers_the_exact_mae_inside_the_domain(pd_run):
     """Tuned gains, re-simulated by plain simulation, beat the paper's and stay 'ok' (SPEC 2)."""
     _, report = pd_run
     paper, tuned = _set(report, "pd", "paper"), _set(report, "pd", "tuned")
-    exact = simulate(Scenario(horizon=0.5), "pd", tuned["gains"], integrator=report["settings"]["integrator"])
+    settings = report["settings"]
+    exact = simulate(Scenario(horizon=0.5), "pd", tuned["gains"], integrator=settings["integrator"],
+                     substeps=settings["substeps"])
     assert exact.status == "ok"
     assert exact.metrics.mae_mm == pytest.approx(tuned["mae_mm"], rel=1e-12)
     assert exact.metrics.mae_mm < 0.7 * simulate(Scenario(horizon=0.5), "pd", integrator="rk").metrics.mae_mm
@@ -86,7 +88,8 @@ def test_resimulating_the_tables_gains_with_the_command_reproduces_the_mae(pd_ru
     gains = ",".join(f"{k}={v!r}" for k, v in tuned["gains"].items())
     path = tmp_path / "r.json"
     assert sim_cli.main(["--controller", "pd", "--gains", gains, "--horizon", "0.5", "--json", str(path),
-                         "--integrator", report["settings"]["integrator"], "--quiet"]) == 0
+                         "--integrator", report["settings"]["integrator"],
+                         "--substeps", str(report["settings"]["substeps"]), "--quiet"]) == 0
     assert json.loads(path.read_text())["mae_mm"] == pytest.approx(tuned["mae_mm"], rel=1e-9)
 
 

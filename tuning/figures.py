@@ -1,24 +1,27 @@
-"""Figures of the verification report (PNG, Agg): the paper's Figs. 4-6 and the MAE landscape.
+"""Figures of the verification report (PNG): the paper's Figs. 4-6 and the MAE landscape.
 
 Each function takes simulation results (``SimResult``) or plain arrays and a path, draws one
-figure and saves it atomically (``ehss_sym.io.atomic_target``).
+figure and saves it atomically (``ehss_sym.io.atomic_target``). Figures are built with
+``matplotlib.figure.Figure`` (no pyplot), so importing this module leaves the user's
+backend (e.g. Jupyter's inline one) alone.
 """
 from __future__ import annotations
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from ehss_sym.io import atomic_target
+from ehss_sym.plant import disturbance, parameter_vector
 
-from ehss_sym.io import atomic_target  # noqa: E402
-from ehss_sym.plant import disturbance, parameter_vector  # noqa: E402
+
+def _figure(nrows: int = 1, ncols: int = 1, figsize=(9, 4), squeeze: bool = True):
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(nrows, ncols, squeeze=squeeze)
 
 
 def _save(fig, path) -> None:
     with atomic_target(path, suffix=".png") as tmp:
         fig.savefig(tmp, dpi=110)
-    plt.close(fig)
 
 
 def _label(r, name: str) -> str:
@@ -28,7 +31,7 @@ def _label(r, name: str) -> str:
 
 def fig4_eso(runs: dict, path) -> None:
     """Fig. 4: ESO tracking, v1 vs z1, v2 vs z2, f_b vs z3, for each ADRC run in ``runs``."""
-    fig, axes = plt.subplots(3, len(runs), figsize=(5 * len(runs), 8), squeeze=False)
+    fig, axes = _figure(3, len(runs), figsize=(5 * len(runs), 8), squeeze=False)
     for col, (name, r) in enumerate(runs.items()):
         s = r.controller_states
         fb = np.array([float(disturbance(t, parameter_vector(r.scenario))) for t in r.t])
@@ -46,7 +49,7 @@ def fig4_eso(runs: dict, path) -> None:
 
 def fig5_tracking(runs: dict, path, zoom=(0.2, 0.3)) -> None:
     """Fig. 5: position tracking of every run against y_d, full horizon and a zoom."""
-    fig, axes = plt.subplots(2, 1, figsize=(9, 7))
+    fig, axes = _figure(2, 1, figsize=(9, 7))
     first = next(iter(runs.values()))
     for ax in axes:
         ax.plot(first.t, first.y_d, "k--", label="y_d")
@@ -67,7 +70,7 @@ def fig5_tracking(runs: dict, path, zoom=(0.2, 0.3)) -> None:
 
 def fig6_error(runs: dict, path) -> None:
     """Fig. 6: tracking error e = y_d - y of every run [mm]."""
-    fig, ax = plt.subplots(figsize=(9, 4))
+    fig, ax = _figure(figsize=(9, 4))
     for name, r in runs.items():
         ax.plot(r.t, 1e3 * r.error, label=_label(r, name))
     ax.set_xlabel("t [s]")
@@ -79,7 +82,7 @@ def fig6_error(runs: dict, path) -> None:
 
 def landscape(w_o, w_c, mae_mm, status, marks: dict, path, title: str) -> None:
     """MAE over (w_o, w_c); cells whose run was not ``ok`` are hatched grey; ``marks`` name -> (w_o, w_c)."""
-    fig, ax = plt.subplots(figsize=(7, 5.5))
+    fig, ax = _figure(figsize=(7, 5.5))
     ok = np.array([[s == "ok" for s in row] for row in status])
     shown = np.where(ok, mae_mm, np.nan)
     mesh = ax.pcolormesh(w_o, w_c, shown.T, shading="nearest", cmap="viridis")

@@ -10,7 +10,6 @@ Exit status: 0 done (even if no tuned gains were found: the report says so); 2 b
 """
 from __future__ import annotations
 
-import argparse
 import platform
 import sys
 import time
@@ -25,12 +24,11 @@ from ehss_sym.closedloop import LoopConfig
 from ehss_sym.controllers import MODES
 from ehss_sym.errors import InputError
 from ehss_sym.gains import CONTROLLERS, GAIN_NAMES, default_gains, gains_dict, gains_from_vector, gains_vector
-from ehss_sym.integrators import DEFAULT_RTOL, DEFAULT_SUBSTEPS, INTEGRATORS
+from ehss_sym.integrators import DEFAULT_RTOL, INTEGRATORS
 from ehss_sym.io import OneLineArgumentParser, json_text, one_line
-from ehss_sym.linearize import spectral_radius
-from ehss_sym.plant import parameter_vector
+from ehss_sym.linearize import loop_spectral_radius
 from ehss_sym.scenario import PRESETS, Scenario, load_scenario
-from ehss_sym.simulation import initial_loop_state, loop_config, simulate
+from ehss_sym.simulation import loop_config, simulate
 
 from .limits import stroke_bound_closed_form
 from .objective import EPS_M, TuningProblem
@@ -39,7 +37,12 @@ from .tables import markdown_text, write_tables
 
 PROG = "optimize"
 DEFAULT_STARTS = 6
-DEFAULT_MAX_ITER = 100
+DEFAULT_MAX_ITER = 150
+TUNING_SUBSTEPS = 8
+"""RK4 steps per sample while tuning. Tuned loops ride the pressure bounds, where the valve term's
+sqrt has an unbounded derivative: with 4 substeps a longer search exploits the RK4 error (the
+winner then fails the 1e-4 CVODES check) and PD stalls at 111.97-112.03 mm; with 8 every PD
+start reaches 111.9377 mm (measured on the paper scenario)."""
 
 
 def build_parser() -> OneLineArgumentParser:
@@ -55,9 +58,9 @@ def build_parser() -> OneLineArgumentParser:
     p.add_argument("--mode", choices=MODES, default="sampled", help="R9 (default: sampled)")
     p.add_argument("--integrator", choices=INTEGRATORS, default="rk",
                    help=f"integrator of the tuning runs: rk (RK4, --substeps per sample, default "
-                        f"{DEFAULT_SUBSTEPS}) or cvodes (--rtol, default {DEFAULT_RTOL:g}); the winner is checked "
+                        f"{TUNING_SUBSTEPS}) or cvodes (--rtol, default {DEFAULT_RTOL:g}); the winner is checked "
                         "with the other one at tight tolerance (default: rk)")
-    p.add_argument("--substeps", type=_positive_int, default=DEFAULT_SUBSTEPS, metavar="N")
+    p.add_argument("--substeps", type=_positive_int, default=TUNING_SUBSTEPS, metavar="N")
     p.add_argument("--rtol", type=_positive_float("number"), default=DEFAULT_RTOL, metavar="X")
     p.add_argument("--horizon", type=_positive_float("number of seconds"), default=None, metavar="SECONDS",
                    help="simulated time [s], a whole number of samples (default: the scenario's)")
@@ -112,8 +115,7 @@ def gain_set(scenario: Scenario, cfg: LoopConfig, label: str, gains: list[float]
     ctrl = cfg.controller
     g = gains_from_vector(ctrl, gains)
     r = simulate(scenario, ctrl, g, cfg.mode, cfg.integrator, substeps=cfg.substeps, rtol=cfg.rtol, atol=cfg.atol)
-    lin_cfg = LoopConfig(ctrl, "sampled", "rk", cfg.Ts, cfg.n_samples, cfg.substeps)
-    rho = spectral_radius(lin_cfg, initial_loop_state(scenario, lin_cfg), gains, parameter_vector(scenario))
+    rho = loop_spectral_radius(scenario, ctrl, gains, cfg.substeps)
     return {"controller": ctrl, "label": label, "gains": gains_dict(g), "mae_mm": r.metrics.mae_mm,
             "steady_mae_mm": r.metrics.steady_mae_mm, "lag_ms": r.metrics.lag_ms, "status": r.status,
             "stop_time_s": r.domain.stop_time_s, "spectral_radius": rho}

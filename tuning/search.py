@@ -33,6 +33,8 @@ from .objective import TuningProblem
 
 THETA_BOUND = math.log(1e4)
 """Each free gain stays within [1e-4, 1e4] times the paper's value."""
+INFEASIBLE_ITER = 40
+"""A start still infeasible after this many SLSQP iterations is abandoned (it cannot win)."""
 TRUST_RTOL = 1e-4
 """MAE agreement required between the tuning integrator and the check integrator."""
 
@@ -186,6 +188,9 @@ def local_search(problem: TuningProblem, theta0: np.ndarray, max_iter: int, repo
     delta, total, outer = 0.5, 0, 0
     status = "maximum iterations reached"
     while total < max_iter:
+        if merit[0] > 0.0 and total >= INFEASIBLE_ITER:
+            status = f"abandoned: still outside the domain after {total} iterations"
+            break
         outer += 1
         lo = np.maximum(theta - delta, -THETA_BOUND)
         hi = np.minimum(theta + delta, THETA_BOUND)

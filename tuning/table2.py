@@ -10,10 +10,10 @@ import casadi as ca
 import numpy as np
 
 from ehss_sym.gains import ADRCGains, gains_vector
-from ehss_sym.linearize import spectral_radius
+from ehss_sym.linearize import loop_spectral_radius
 from ehss_sym.plant import parameter_vector, plant_ode
 from ehss_sym.scenario import Scenario
-from ehss_sym.simulation import initial_loop_state, loop_config, simulate
+from ehss_sym.simulation import simulate
 
 from .bandwidth import bandwidths_of
 
@@ -51,21 +51,17 @@ def table2_runs(scenario: Scenario) -> dict:
         out[mode] = {"status": r.status, "stop_time_s": r.domain.stop_time_s, "mae_mm": r.metrics.mae_mm,
                      "lag_ms": r.metrics.lag_ms,
                      "event": None if r.domain.event is None else r.domain.event.message}
-    cfg = loop_config(scenario, "adrc", "sampled", "rk", 4, 1e-8, 1e-10)
-    out["spectral_radius"] = spectral_radius(cfg, initial_loop_state(scenario, cfg), gains_vector(g),
-                                             parameter_vector(scenario))
+    out["spectral_radius"] = loop_spectral_radius(scenario, "adrc", g)
     return out
 
 
 def b0_scan(scenario: Scenario, b0_values) -> list[dict]:
     """Table II's other gains with each b0: spectral radius (sampled, initial point) and the
     nonlinear run's status (CVODES, sampled)."""
-    cfg = loop_config(scenario, "adrc", "sampled", "rk", 4, 1e-8, 1e-10)
-    X0, p = initial_loop_state(scenario, cfg), parameter_vector(scenario)
     rows = []
     for b0 in b0_values:
         g = replace(ADRCGains(), b0=float(b0))
         r = simulate(scenario, "adrc", g)
-        rows.append({"b0": float(b0), "spectral_radius": spectral_radius(cfg, X0, gains_vector(g), p),
+        rows.append({"b0": float(b0), "spectral_radius": loop_spectral_radius(scenario, "adrc", g),
                      "status": r.status, "stop_time_s": r.domain.stop_time_s, "mae_mm": r.metrics.mae_mm})
     return rows

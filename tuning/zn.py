@@ -41,7 +41,7 @@ def regulation_scenario(scenario: Scenario) -> Scenario:
 
 def _oscillatory_pair(scenario: Scenario, Kp: float):
     sc = regulation_scenario(scenario)
-    cfg = loop_config(sc, "pd", "sampled", "rk", 4, 1e-8, 1e-10)
+    cfg = loop_config(sc, "pd")
     p = parameter_vector(sc)
     guess = np.array(initial_loop_state(sc, cfg), float)
     guess[0] = 0.02 / Kp  # the leakage-feeding current is ~ -0.02 A on Table I

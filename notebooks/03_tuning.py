@@ -1,0 +1,203 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: ipynb,py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.7
+#   kernelspec:
+#     display_name: Python 3 (ipykernel)
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 03 - Tuning: exact gradients, a short tuning run, the MAE landscape
+#
+# `tuning.objective.TuningProblem` turns the simulated closed loop into one CasADi Function of the
+# scaled free gains theta (log-gains over the paper's values, gain = nominal*exp(theta)):
+# the smooth MAE surrogate J [mm] and the validity-domain constraints c(theta) <= 0, with their
+# exact derivatives by CasADi's AD through every sample. `tuning.search.multistart` minimises J
+# from several starts. The full run is `python -m tuning.optimize` (results in `results/`); here
+# short horizons keep it to seconds. `EHSS_FAST=1` (what the tests set) shortens them further.
+
+# %%
+import json
+import os
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import numpy as np
+
+from ehss_sym import PRESETS, make_gains, simulate
+from ehss_sym.gains import GAIN_NAMES, default_gains, gains_from_vector, gains_vector
+from ehss_sym.simulation import loop_config
+from tuning.bandwidth import adrc_from_bandwidths, bandwidths_of
+from tuning.limits import stroke_bound_samples
+from tuning.objective import TuningProblem
+from tuning.search import make_starts, multistart
+from tuning.verify import landscape_grid
+
+# tuning.verify imports tuning.figures, which selects the Agg backend: inline figures again in Jupyter
+# %matplotlib inline
+
+FAST = os.environ.get("EHSS_FAST", "0") == "1"
+PD_GRAD_HORIZON = 0.3 if FAST else 1.0  # [s]
+ADRC_GRAD_HORIZON = 0.1  # [s] bandwidth-family ADRCs leave the domain after ~0.1-0.2 s
+TUNE_HORIZON, TUNE_STARTS, TUNE_ITER = (0.5, 2, 10) if FAST else (1.0, 2, 30)
+LANDSCAPE_HORIZON, LANDSCAPE_N = (0.5, 3) if FAST else (5.0, 11)
+TUNED_GAINS = Path.cwd().parent / "results" / "tuned_gains.json"  # run from notebooks/
+print(f"FAST = {FAST}")
+
+
+def problem(controller, horizon):
+    """Every gain but b0 free, RK4 at 4 substeps (the tuning's integrator), interpreted (no C compile)."""
+    sc = PRESETS["paper"].with_horizon(horizon)
+    cfg = loop_config(sc, controller, "sampled", "rk", 4, 1e-8, 1e-10)
+    free = tuple(n for n in GAIN_NAMES[controller] if n != "b0")
+    return TuningProblem(sc, cfg, free, tuple(gains_vector(default_gains(controller))), compiled=False)
+
+
+# %% [markdown]
+# ## Exact gradients against finite differences
+#
+# At one point per controller, dJ/dtheta and dc/dtheta from AD against central differences
+# (f(theta + h e_k) - f(theta - h e_k))/2h. Each point is a run that stays `ok` over its horizon, so
+# no radicand is clipped and the extreme samples behind the max/min constraints are unique: FD
+# converges to AD at order h^2 there, until rounding (~1e-16*|f|/h) takes over.
+
+# %%
+def central_differences(prob, theta, h):
+    """Central differences of J and c in every direction of theta."""
+    n, m = len(theta), len(prob.constraint_names)
+    dJ, dc = np.zeros(n), np.zeros((m, n))
+    for k in range(n):
+        step = h * np.eye(n)[k]
+        (Jp, cp, *_), (Jm, cm, *_) = prob.evaluate(theta + step), prob.evaluate(theta - step)
+        dJ[k], dc[:, k] = (Jp - Jm) / (2 * h), (cp - cm) / (2 * h)
+    return dJ, dc
+
+
+def rel_error(ad, fd, floor=1e-3):
+    """Largest |ad - fd| / max(|fd|, floor): J is in mm and c is normalised, so entries below 1e-3
+    per unit log-gain are immaterial and are compared absolutely against the floor."""
+    return float(np.max(np.abs(ad - fd) / np.maximum(np.abs(fd), floor)))
+
+
+points = {"pd": (problem("pd", PD_GRAD_HORIZON), make_gains("pd", {"Kp": 20.0, "Kd": 2.0})),
+          "adrc": (problem("adrc", ADRC_GRAD_HORIZON), adrc_from_bandwidths(300.0, 5.0))}
+steps = np.logspace(-1, -7, 13)
+fig, ax = plt.subplots(figsize=(7, 4))
+for ctrl, (prob, g) in points.items():
+    assert simulate(prob.scenario, ctrl, g, integrator="rk").status == "ok"
+    theta = prob.theta_of(g)
+    J, c, dJ, dc = prob.evaluate(theta)
+    errors = []
+    for h in steps:
+        fdJ, fdc = central_differences(prob, theta, h)
+        errors.append(max(rel_error(dJ, fdJ), rel_error(dc, fdc)))
+    err = errors[int(np.argmin(abs(steps - 1e-4)))]
+    print(f"{ctrl} over {prob.scenario.horizon:g} s at {gains_from_vector(ctrl, prob.gains_of(theta))}")
+    print(f"   J = {J:.4f} mm, dJ/dtheta = {np.array2string(dJ, precision=5)}")
+    print(f"   largest relative AD - FD difference at h = 1e-4: {err:.2e}")
+    assert err < 1e-5, (ctrl, err)
+    ax.loglog(steps, errors, "o-", label=f"{ctrl} ({len(prob.free)} gains)")
+ax.loglog(steps, 1e-2 * steps**2 / steps[0] ** 2, "k:", label="slope h^2")
+ax.set_xlabel("FD step h (in log-gain)")
+ax.set_ylabel("max relative |AD - FD|")
+ax.invert_xaxis()
+ax.legend()
+fig.tight_layout()
+
+# %% [markdown]
+# ## A short tuning run
+#
+# PD over a short horizon, from the paper's gains and one grid start (`make_starts`), a few
+# iterations of the trust-region SLSQP of `tuning.search`. Each result is re-simulated exactly
+# (`simulate`, status by R8) and the best feasible one is checked with the other integrator
+# (CVODES at rtol 1e-10).
+
+# %%
+prob = problem("pd", TUNE_HORIZON)
+paper_pd = gains_vector(default_gains("pd"))
+search = multistart(prob, make_starts("pd", paper_pd, TUNE_STARTS, seed=0), TUNE_ITER)
+bound_mm = 1e3 * stroke_bound_samples(prob.scenario)
+for rec in search.records:
+    print(f"{rec.start.label:>22}: MAE {rec.start_mae_mm:8.3f} -> {rec.mae_mm:8.3f} mm, {rec.status}, "
+          f"{rec.iterations} SLSQP iterations, {rec.wall_s:.1f} s")
+best = search.best
+assert best is not None, search.flags
+tuned_pd = gains_from_vector("pd", best.gains)
+print(f"best: {tuned_pd}; check: {best.check}")
+assert best.status == "ok" and best.check["passed"]
+assert bound_mm < best.mae_mm < 0.8 * search.records[0].start_mae_mm
+# the 5 s, 6-start run of `python -m tuning.optimize`, for comparison
+committed = json.loads(TUNED_GAINS.read_text(encoding="utf-8"))
+print("results/tuned_gains.json:", {s["label"]: (s["gains"], round(s["mae_mm"], 3))
+                                    for s in committed["gain_sets"] if s["controller"] == "pd"})
+
+# %%
+runs = {"paper": simulate(prob.scenario, "pd"), "tuned here": simulate(prob.scenario, "pd", tuned_pd)}
+fig, ax = plt.subplots(figsize=(9, 4))
+ax.plot(runs["paper"].t, runs["paper"].y_d, "k--", label="y_d")
+for name, r in runs.items():
+    ax.plot(r.t, r.y, label=f"PD {name}: MAE {r.metrics.mae_mm:.1f} mm ({r.status})")
+for s in (prob.scenario.params.stroke, -prob.scenario.params.stroke):
+    ax.axhline(s, color="r", ls=":", lw=1)
+ax.set_xlabel("t [s]")
+ax.set_ylabel("position [m]")
+ax.legend(loc="lower left", fontsize=8)
+fig.tight_layout()
+
+# %% [markdown]
+# ## The MAE landscape of the bandwidth family
+#
+# Gao's family (ESO (3 w_o, 3 w_o^2, w_o^3), law Kp = w_c^2, Kd = 2 w_c, TD at 1000 rad/s, b0 = 1)
+# over a log grid of (w_o, w_c) with `tuning.verify.landscape_grid` (RK4, sampled). Table II is the
+# member (100, 50), a grid point here. The colour is the MAE over the samples each run used: for an
+# `invalid` run that is only the part before its stop, so only `ok` and `left_domain` cells are
+# whole-horizon values. The tuned ADRC of `results/` is marked at w_o = beta1/3, w_c = sqrt(Kp),
+# but it is not a family member.
+
+# %%
+w_o = np.geomspace(10.0, 1000.0, LANDSCAPE_N)  # odd N: contains 100
+w_c = np.geomspace(0.5, 50.0, LANDSCAPE_N)  # ends at 50
+sc = PRESETS["paper"].with_horizon(LANDSCAPE_HORIZON)
+land = landscape_grid(sc, w_o, w_c)
+mae = np.array([[np.nan if v is None else v for v in row] for row in land["mae_mm"]])
+status = np.array(land["status"])
+table2 = bandwidths_of(default_gains("adrc"))
+a, b = int(np.argmin(abs(w_o - table2["w_o"]))), int(np.argmin(abs(w_c - table2["w_c"])))
+counts = {str(s): int(np.sum(status == s)) for s in np.unique(status)}
+print(f"{LANDSCAPE_N}x{LANDSCAPE_N} grid over {LANDSCAPE_HORIZON:g} s: {counts}")
+print(f"Table II at (w_o, w_c) = ({w_o[a]:g}, {w_c[b]:g}): {status[a, b]}, MAE {mae[a, b]:.2f} mm")
+finished = np.isin(status, ("ok", "left_domain"))
+print(f"whole-horizon MAE of the finished runs: {np.nanmin(np.where(finished, mae, np.nan)):.1f} mm and up; "
+      f"stroke bound {1e3 * stroke_bound_samples(sc):.2f} mm")
+assert np.isclose(w_o[a], table2["w_o"]) and np.isclose(w_c[b], table2["w_c"]) and table2["family_mismatch"] < 1e-12
+assert status[a, b] == "invalid"
+assert np.all(mae[finished] >= 1e3 * stroke_bound_samples(sc))
+
+# %%
+tuned = make_gains("adrc", next(s["gains"] for s in committed["gain_sets"]
+                                if s["controller"] == "adrc" and s["label"] == "tuned"))
+bw = bandwidths_of(tuned)
+fig, ax = plt.subplots(figsize=(8, 6))
+mesh = ax.pcolormesh(w_o, w_c, mae.T, shading="nearest", cmap="viridis")
+fig.colorbar(mesh, ax=ax, label="MAE over the samples used [mm]")
+for s, marker in (("ok", "o"), ("left_domain", "s"), ("invalid", "x"), ("diverged", "+")):
+    ia, ib = np.nonzero(status == s)
+    if len(ia):
+        ax.plot(w_o[ia], w_c[ib], marker, color="w", mec="k", ls="none", ms=7, label=s)
+ax.plot(table2["w_o"], table2["w_c"], "r*", ms=18, mec="k", label="Table II")
+ax.plot(bw["w_o"], bw["w_c"], "D", color="orange", mec="k", ms=9,
+        label=f"tuned ADRC (not in the family, mismatch {bw['family_mismatch']:.1f})")
+ax.set_xscale("log")
+ax.set_yscale("log")
+ax.set_xlabel("observer bandwidth w_o [rad/s]")
+ax.set_ylabel("controller bandwidth w_c [rad/s]")
+ax.set_title(f"ADRC bandwidth family on the paper scenario, {LANDSCAPE_HORIZON:g} s")
+ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=3, fontsize=8)
+fig.tight_layout()
