@@ -9,7 +9,7 @@
 (e) wall time of the default ``python -m tuning.optimize``, cold cache and warm.
 Every time is the median of repeated runs after a warm-up. Headline keys are at the issue's
 reference configuration (one RK4 step per 1 ms sample); keys ending ``_substeps4`` are at the
-tuning default (4 steps per sample). Nothing here fails on a time.
+default of single rk simulations (4 steps per sample; the tuning uses 8). Nothing here fails on a time.
 """
 from __future__ import annotations
 
@@ -29,7 +29,7 @@ import numpy as np
 import scipy
 
 from ehss_sym import fastpath
-from ehss_sym.batch import batch_metrics, batch_function, default_threads
+from ehss_sym.batch import batch_metrics, default_threads, evaluate_batch
 from ehss_sym.fastpath import KernelSpec, kernel
 from ehss_sym.simulation import loop_config, resolve_scenario
 
@@ -108,8 +108,8 @@ def batch_throughput(sc, substeps: int, repeat: int, out: dict, log) -> None:
     cfg = cfg_of(sc, "pd", substeps)
     for n in (64, 1024):
         G = np.column_stack([10 ** rng.uniform(0.3, 1.7, n), 10 ** rng.uniform(-1, 1, n)])
-        f = batch_function(KernelSpec(sc, cfg, "metrics"), n, default_threads())
-        t = median_time(lambda: f(G.T), repeat if n == 64 else max(3, repeat // 4))
+        spec = KernelSpec(sc, cfg, "metrics")
+        t = median_time(lambda: evaluate_batch(spec, G.T, default_threads()), repeat if n == 64 else max(3, repeat // 4))
         t_all = median_time(lambda: batch_metrics(sc, "pd", G, cfg=cfg), 3)
         out[f"batch_runs_per_s_{n}{suffix}"] = n / t
         out[f"batch_api_runs_per_s_{n}{suffix}"] = n / t_all
@@ -199,7 +199,8 @@ def markdown(res: dict) -> str:
         f"NumPy {m['numpy']}, SciPy {m['scipy']}; {m['compiler']} `{m['flags']}`.", "",
         "Paper scenario, 5 s (5000 samples), sampled loop. Medians of repeated runs after a warm-up. "
         "Column 'RK4 x1': one RK4 step per sample (the issue's reference configuration); "
-        "'RK4 x4': the tuning default (4 steps per sample).", "",
+        "'RK4 x4': the default of single rk simulations (4 steps per sample; "
+        "`python -m tuning.optimize` uses 8, see its timing below).", "",
         "| figure | RK4 x1 | RK4 x4 | target |", "|---|---|---|---|",
         row("scipy solve_ivp loop, PD [s]", "scipy_loop_s_pd", ".3f"),
         row("scipy solve_ivp loop, ADRC [s]", "scipy_loop_s_adrc", ".3f"),
@@ -258,7 +259,7 @@ def main(argv=None) -> int:
         tune_wall(fig, log)
     res = {"machine": machine(), "figures": fig, "targets": TARGETS,
            "configuration": {"scenario": "paper", "horizon_s": sc.horizon, "samples": sc.n_samples,
-                             "headline_substeps": 1, "suffix_substeps4": "tuning default, 4 RK4 steps per sample",
+                             "headline_substeps": 1, "suffix_substeps4": "rk simulation default, 4 RK4 steps per sample (tuning uses 8)",
                              "pd_gains": PD_GAINS, "adrc_gains": ADRC_GAINS,
                              "scipy_loop": f"RK45 rtol={scipy_loop.RTOL:g} atol={scipy_loop.ATOL}"}}
     os.makedirs(args.out, exist_ok=True)
