@@ -162,3 +162,30 @@ class OneLineArgumentParser(argparse.ArgumentParser):
     def error(self, message: str):  # noqa: D401 - argparse API
         """Print ``<prog>: error: <message>`` to stderr and exit 2."""
         self.exit(2, f"{self.prog}: error: {one_line(message)}\n")
+
+
+def run_guarded(prog: str, body, debug: bool = False, interrupted: str = "interrupted") -> int:
+    """Run ``body()`` as a command's main work and return its exit status.
+
+    0 when it returns; 2 for :class:`ehss_sym.errors.InputError` (one line
+    ``<prog>: error: ...``); 130 on Ctrl-C; 1 for anything else (one line, a traceback only
+    with ``debug``).
+    """
+    import traceback
+
+    from .errors import InputError
+
+    try:
+        body()
+    except InputError as exc:
+        print(f"{prog}: error: {one_line(exc)}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{prog}: error: {interrupted}", file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001 - the command's last line of defence
+        if debug:
+            traceback.print_exc(file=sys.stderr)
+        print(f"{prog}: internal error: {type(exc).__name__}: {one_line(exc)[:300]}", file=sys.stderr)
+        return 1
+    return 0

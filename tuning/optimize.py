@@ -13,7 +13,6 @@ from __future__ import annotations
 import platform
 import sys
 import time
-import traceback
 
 import casadi
 import numpy as np
@@ -25,7 +24,7 @@ from ehss_sym.controllers import MODES
 from ehss_sym.errors import InputError
 from ehss_sym.gains import CONTROLLERS, GAIN_NAMES, default_gains, gains_dict, gains_from_vector, gains_vector
 from ehss_sym.integrators import DEFAULT_RTOL, INTEGRATORS
-from ehss_sym.io import OneLineArgumentParser, json_text, one_line
+from ehss_sym.io import OneLineArgumentParser, json_text, run_guarded
 from ehss_sym.linearize import loop_spectral_radius
 from ehss_sym.scenario import PRESETS, Scenario, load_scenario
 from ehss_sym.simulation import loop_config, simulate
@@ -180,7 +179,7 @@ def main(argv: list[str] | None = None) -> int:
         if not args.quiet:
             print(msg, file=sys.stderr if args.json == "-" else sys.stdout, flush=True)
 
-    try:
+    def body() -> None:
         prep = prepare(args)
         report = run(args, prep, log)
         json_text(report)  # fails before any file is replaced
@@ -190,18 +189,8 @@ def main(argv: list[str] | None = None) -> int:
             log("wrote " + ", ".join(paths))
         if args.json == "-":
             sys.stdout.write(json_text(report))
-    except InputError as exc:
-        print(f"{PROG}: error: {one_line(exc)}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"{PROG}: error: interrupted, nothing written", file=sys.stderr)
-        return 130
-    except Exception as exc:  # noqa: BLE001 - the command's last line of defence
-        if debug_enabled():
-            traceback.print_exc(file=sys.stderr)
-        print(f"{PROG}: internal error: {type(exc).__name__}: {one_line(exc)[:300]}", file=sys.stderr)
-        return 1
-    return 0
+
+    return run_guarded(PROG, body, debug_enabled(), "interrupted, nothing written")
 
 
 if __name__ == "__main__":

@@ -12,9 +12,7 @@ import json
 import math
 import os
 import platform
-import sys
 import time
-import traceback
 
 import casadi
 import numpy as np
@@ -23,7 +21,7 @@ from ehss_sym.batch import batch_metrics
 from ehss_sym.cli import debug_enabled
 from ehss_sym.errors import InputError
 from ehss_sym.gains import ADRCGains, PDGains, gains_dict, make_gains
-from ehss_sym.io import OneLineArgumentParser, json_text, one_line, write_atomic
+from ehss_sym.io import OneLineArgumentParser, json_text, run_guarded, write_atomic
 from ehss_sym.linearize import loop_spectral_radius
 from ehss_sym.scenario import preset
 from ehss_sym.simulation import simulate
@@ -161,18 +159,14 @@ def claims(sets: dict, zn: dict, table2: dict) -> list[dict]:
         return "; ".join(f"{m}: {_fmt(r[key])} {unit} ({r['status']})" for m, r in zip(("sampled", "continuous"), runs))
 
     rows = []
-    v, why = verdict_mae(PAPER["adrc_mae_mm"], adrc_runs)
-    rows.append({"claim": "ADRC MAE", "paper": "12.37 mm", "measured": measured(adrc_runs, "mae_mm", "mm"),
-                 "verdict": v, "reason": why, "evidence": "Table II section; fig5_tracking.png"})
-    v, why = verdict_mae(PAPER["pd_mae_mm"], pd_runs)
-    rows.append({"claim": "PD MAE", "paper": "12.58 mm", "measured": measured(pd_runs, "mae_mm", "mm"),
-                 "verdict": v, "reason": why, "evidence": "PD section; fig5_tracking.png, fig6_error.png"})
-    v, why = verdict_lag(PAPER["adrc_lag_ms"], adrc_runs)
-    rows.append({"claim": "ADRC lag", "paper": "1 ms", "measured": measured(adrc_runs, "lag_ms", "ms"),
-                 "verdict": v, "reason": why, "evidence": "Table II section"})
-    v, why = verdict_lag(PAPER["pd_lag_ms"], pd_runs)
-    rows.append({"claim": "PD lag", "paper": "2 ms", "measured": measured(pd_runs, "lag_ms", "ms"),
-                 "verdict": v, "reason": why, "evidence": "PD section"})
+    for claim, paper, check, runs, key, unit, evidence in (
+            ("ADRC MAE", "adrc_mae_mm", verdict_mae, adrc_runs, "mae_mm", "mm", "Table II section; fig5_tracking.png"),
+            ("PD MAE", "pd_mae_mm", verdict_mae, pd_runs, "mae_mm", "mm", "PD section; fig5_tracking.png, fig6_error.png"),
+            ("ADRC lag", "adrc_lag_ms", verdict_lag, adrc_runs, "lag_ms", "ms", "Table II section"),
+            ("PD lag", "pd_lag_ms", verdict_lag, pd_runs, "lag_ms", "ms", "PD section")):
+        v, why = check(PAPER[paper], runs)
+        rows.append({"claim": claim, "paper": f"{PAPER[paper]:g} {unit}", "measured": measured(runs, key, unit),
+                     "verdict": v, "reason": why, "evidence": evidence})
     g = zn["zn_gains"]
     close = abs(g["Kp"] - PAPER["pd_Kp"]) <= GAIN_RTOL * PAPER["pd_Kp"] and \
         abs(g["Kd"] - PAPER["pd_Kd"]) <= GAIN_RTOL * PAPER["pd_Kd"]
@@ -372,7 +366,7 @@ def main(argv: list[str] | None = None) -> int:
         if not args.quiet:
             print(msg, flush=True)
 
-    try:
+    def body() -> None:
         if not os.path.isdir(args.out):
             raise InputError(f"--out {args.out!r} is not an existing directory")
         if not os.access(args.out, os.W_OK | os.X_OK):
@@ -382,18 +376,8 @@ def main(argv: list[str] | None = None) -> int:
         write_atomic(os.path.join(args.out, "verification.json"), data)
         write_atomic(os.path.join(args.out, "REPORT.md"), report)
         log(f"wrote {os.path.join(args.out, 'REPORT.md')}, verification.json and {len(v['figures'])} figures")
-    except InputError as exc:
-        print(f"{PROG}: error: {one_line(exc)}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"{PROG}: error: interrupted", file=sys.stderr)
-        return 130
-    except Exception as exc:  # noqa: BLE001 - the command's last line of defence
-        if debug_enabled():
-            traceback.print_exc(file=sys.stderr)
-        print(f"{PROG}: internal error: {type(exc).__name__}: {one_line(exc)[:300]}", file=sys.stderr)
-        return 1
-    return 0
+
+    return run_guarded(PROG, body, debug_enabled())
 
 
 if __name__ == "__main__":
