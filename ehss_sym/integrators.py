@@ -18,7 +18,10 @@ SIMULATE_INTEGRATOR = "cvodes"
 derivative and RK4 at 4 substeps errs by mm (Table II ADRC: 7.5 mm at 0.15 s); CVODES does not."""
 DEFAULT_SUBSTEPS = 4
 """RK4 steps per 1 ms sample by default (checked against CVODES in the tests)."""
-DEFAULT_RTOL = 1e-8
+DEFAULT_RTOL = 1e-10
+"""CVODES relative tolerance. Runs that ride the pressure bounds (where the clipped sqrt has an
+unbounded slope) need it: long-stroke Table II gives MAE 130.51 mm at (rtol, atol) = (1e-8, 1e-10),
+129.4389 mm at (1e-10, 1e-10) and 129.4389 mm at (1e-12, 1e-12)."""
 DEFAULT_ATOL = 1e-10
 
 
