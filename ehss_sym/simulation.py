@@ -13,7 +13,7 @@ from .closedloop import LoopConfig, closed_loop, loop_sample, sample_times
 from .controllers import initial_controller_state
 from .domain import DomainReport, check_domain
 from .errors import InputError
-from .gains import GAIN_CLASSES, check_controller, gains_dict, gains_vector, make_gains
+from .gains import GAIN_CLASSES, GAIN_NAMES, check_controller, gains_dict, gains_from_vector, gains_vector, make_gains
 from .io import captured_output
 from .integrators import DEFAULT_ATOL, DEFAULT_RTOL, DEFAULT_SUBSTEPS, SIMULATE_INTEGRATOR
 from .metrics import Metrics, compute_metrics
@@ -172,7 +172,10 @@ def resolve_gains(controller: str, gains):
         return make_gains(controller, gains)
     if is_dataclass(gains) and isinstance(gains, GAIN_CLASSES[controller]):
         return gains
-    raise InputError(f"gains for {controller} must be a dict or {GAIN_CLASSES[controller].__name__}, got {gains!r}")
+    if isinstance(gains, (list, tuple, np.ndarray)) and len(gains) == len(GAIN_NAMES[controller]):
+        return gains_from_vector(controller, gains)
+    raise InputError(f"gains for {controller} must be a dict, a {GAIN_CLASSES[controller].__name__} or a sequence "
+                     f"ordered as ({', '.join(GAIN_NAMES[controller])}), got {gains!r}")
 
 
 def loop_config(scenario: Scenario, controller: str, mode: str = "sampled", integrator: str = "rk",
@@ -229,7 +232,7 @@ def simulate(scenario="paper", controller: str = "pd", gains=None, mode: str = "
 
     scenario: a :class:`Scenario`, a preset name (``paper``) or a ``.toml`` file.
     controller: ``pd`` or ``adrc``; gains: None (the paper's), a dict name -> value
-    (others at the paper's) or a gains dataclass. mode: ``sampled`` or ``continuous``
+    (others at the paper's), a gains dataclass or a sequence in ``GAIN_NAMES`` order. mode: ``sampled`` or ``continuous``
     (R9). integrator: ``cvodes`` (default; ``rtol``, ``atol``) or ``rk`` (RK4, ``substeps`` per
     sample; fast, but loses accuracy where a pressure rides Ps or Pr, see ``docs/MODEL.md``). horizon: seconds, overriding the scenario's (whole number of samples).
     """

@@ -70,6 +70,16 @@ class TuningProblem:
     """Compile the objective and its derivatives to C when a compiler exists (cached on disk, see
     ``ehss_sym.fastpath``; the VM otherwise)."""
 
+    def __post_init__(self) -> None:
+        sc, cfg = self.scenario, self.cfg
+        if cfg.n_samples != sc.n_samples or abs(cfg.Ts - sc.Ts) > 1e-15 or cfg.plant != sc.plant:
+            raise ValueError(f"cfg (N={cfg.n_samples}, Ts={cfg.Ts}, plant={cfg.plant}) does not match the scenario "
+                             f"(N={sc.n_samples}, Ts={sc.Ts}, plant={sc.plant}); build it with loop_config(scenario, ...)")
+        unknown = [n for n in self.free if n not in self.names]
+        if unknown or len(self.nominal) != len(self.names):
+            raise ValueError(f"free gains {unknown} unknown or nominal of length {len(self.nominal)} "
+                             f"(allowed names: {', '.join(self.names)})")
+
     @property
     def names(self) -> tuple[str, ...]:
         return GAIN_NAMES[self.cfg.controller]
