@@ -42,10 +42,9 @@ import numpy as np
 
 from .closedloop import LoopConfig, loop_sample, sample_times
 from .controllers import controller_step
-from .integrators import make_step
-from .plant import plant_ode, reference
 from .errors import InputError
-from .plant import parameter_vector
+from .integrators import make_step
+from .plant import parameter_vector, plant_ode, reference
 from .scenario import Scenario
 
 CACHE_ENV = "EHSS_CACHE_DIR"
