@@ -81,14 +81,18 @@ def fig6_error(runs: dict, path) -> None:
 
 
 def landscape(w_o, w_c, mae_mm, status, marks: dict, path, title: str) -> None:
-    """MAE over (w_o, w_c); cells whose run was not ``ok`` are hatched grey; ``marks`` name -> (w_o, w_c)."""
+    """MAE over (w_o, w_c) of the runs that finished (``ok``; ``left_domain`` crossed with x);
+    cells that stopped (``invalid``/``diverged``) are grey; ``marks`` name -> (w_o, w_c)."""
     fig, ax = _figure(figsize=(7, 5.5))
-    ok = np.array([[s == "ok" for s in row] for row in status])
-    shown = np.where(ok, mae_mm, np.nan)
-    mesh = ax.pcolormesh(w_o, w_c, shown.T, shading="nearest", cmap="viridis")
-    ax.pcolormesh(w_o, w_c, np.where(ok, np.nan, 1.0).T, shading="nearest", cmap="Greys", vmin=0, vmax=2,
-                  hatch="//", alpha=0.5)
-    fig.colorbar(mesh, ax=ax, label="MAE [mm] (runs with status ok)")
+    st = np.array(status)
+    finished = (st == "ok") | (st == "left_domain")
+    mesh = ax.pcolormesh(w_o, w_c, np.where(finished, mae_mm, np.nan).T, shading="nearest", cmap="viridis")
+    ax.pcolormesh(w_o, w_c, np.where(finished, np.nan, 1.0).T, shading="nearest", cmap="Greys", vmin=0, vmax=2)
+    a, b = np.nonzero(st == "left_domain")
+    ax.plot(np.asarray(w_o)[a], np.asarray(w_c)[b], "kx", ms=5, label="left_domain (pressure)")
+    if len(a):
+        ax.legend(loc="lower right", fontsize=8)
+    fig.colorbar(mesh, ax=ax, label="MAE [mm] (grey: invalid or diverged)")
     for name, (a, b) in marks.items():
         ax.plot(a, b, "r*" if name.startswith("Table") else "wo", ms=12, mec="k")
         ax.annotate(name, (a, b), textcoords="offset points", xytext=(6, 6), color="k", fontsize=9)

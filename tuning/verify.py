@@ -308,8 +308,8 @@ def run(args, log) -> dict:
     fig_dir = os.path.join(args.out, "figures")
     os.makedirs(fig_dir, exist_ok=True)
     log("landscape over (w_o, w_c)")
-    w_o = np.logspace(1, 3.5, 4 if args.quick else 12)
-    w_c = np.logspace(0, 2, 4 if args.quick else 12)
+    w_o = np.logspace(1, 3.5, 4 if args.quick else 16)
+    w_c = np.logspace(-1, 2, 4 if args.quick else 16)
     land = landscape_grid(sc, w_o, w_c)
     marks = {"Table II": (100.0, 50.0)}
     if "ADRC tuned" in sets:
