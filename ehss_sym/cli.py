@@ -213,11 +213,9 @@ def _error(kind: str, message: object) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Run ``python -m ehss_sym.simulate`` with ``argv`` (default ``sys.argv[1:]``); return the exit status."""
-    parser = build_parser()
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as exc:  # --help (0) or a usage error (2), already reported on one line
-        return exc.code if isinstance(exc.code, int) else 2
+    args, status = build_parser().parse_or_status(argv)
+    if args is None:
+        return status
     try:
         kwargs = prepare(args)
         run(args, kwargs)

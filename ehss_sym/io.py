@@ -163,6 +163,13 @@ class OneLineArgumentParser(argparse.ArgumentParser):
         """Print ``<prog>: error: <message>`` to stderr and exit 2."""
         self.exit(2, f"{self.prog}: error: {one_line(message)}\n")
 
+    def parse_or_status(self, argv) -> tuple[argparse.Namespace | None, int | None]:
+        """(args, None), or (None, exit status) after ``--help`` (0) or a usage error (2, reported)."""
+        try:
+            return self.parse_args(argv), None
+        except SystemExit as exc:
+            return None, exc.code if isinstance(exc.code, int) else 2
+
 
 def run_guarded(prog: str, body, debug: bool = False, interrupted: str = "interrupted") -> int:
     """Run ``body()`` as a command's main work and return its exit status.

@@ -169,11 +169,9 @@ def run(args, prep, log) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as exc:
-        return exc.code if isinstance(exc.code, int) else 2
+    args, status = build_parser().parse_or_status(argv)
+    if args is None:
+        return status
 
     def log(msg: str) -> None:
         if not args.quiet:
