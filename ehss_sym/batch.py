@@ -63,12 +63,10 @@ class BatchResult:
 
 
 @lru_cache(maxsize=64)
-def batch_function(spec: KernelSpec, n: int, threads: int, compiled: bool = True) -> ca.Function:
-    """``metrics`` kernel mapped over n gain columns with ``threads`` threads."""
+def batch_function(spec: KernelSpec, n: int, compiled: bool = True) -> ca.Function:
+    """``metrics`` kernel mapped serially over n gain columns (parallelism: ``evaluate_batch``)."""
     f = kernel(spec, compiled)
-    if n == 1:
-        return f
-    return f.map(n, "thread", threads) if threads > 1 else f.map(n, "serial")
+    return f if n == 1 else f.map(n, "serial")
 
 
 _POOL: dict[int, object] = {}
@@ -86,7 +84,7 @@ def _pool(workers: int):
 
 def _eval_chunk(spec: KernelSpec, G: np.ndarray) -> np.ndarray:
     """Worker: the compiled kernel over the columns of G, serially (loaded from the disk cache)."""
-    return np.array(batch_function(spec, G.shape[1], 1, True)(G)).reshape(len(METRIC_NAMES), G.shape[1])
+    return np.array(batch_function(spec, G.shape[1], True)(G)).reshape(len(METRIC_NAMES), G.shape[1])
 
 
 def evaluate_batch(spec: KernelSpec, G: np.ndarray, workers: int, compiled: bool = True) -> np.ndarray:
@@ -99,7 +97,7 @@ def evaluate_batch(spec: KernelSpec, G: np.ndarray, workers: int, compiled: bool
     """
     n = G.shape[1]
     if not compiled or workers < 2 or n < 2 * workers or not hasattr(os, "fork"):
-        return np.array(batch_function(spec, n, 1, compiled)(G)).reshape(len(METRIC_NAMES), n)
+        return np.array(batch_function(spec, n, compiled)(G)).reshape(len(METRIC_NAMES), n)
     kernel(spec, compiled)  # compile (or load) once in the parent: the workers find it on disk
     chunks = np.array_split(np.arange(n), workers)
     parts = _pool(workers).map(_eval_chunk, [spec] * workers, [G[:, c] for c in chunks])

@@ -57,11 +57,18 @@ def loop_spectral_radius(scenario, controller: str, gains, substeps: int | None 
     return spectral_radius(cfg, initial_loop_state(scenario, cfg), list(g), parameter_vector(scenario))
 
 
+@lru_cache(maxsize=None)
+def sample_equilibrium_solver(cfg: LoopConfig) -> ca.Function:
+    """``sample_equilibrium(X_guess, g, p) -> X``: Newton on X = loop_sample(X, 0, g, p)."""
+    sample = loop_sample(cfg)
+    X = ca.MX.sym("X", sample.size1_in(0))
+    g, p = ca.MX.sym("g", sample.size1_in(2)), ca.MX.sym("p", sample.size1_in(3))
+    residual = ca.Function("sample_residual", [X, g, p], [sample(X, 0.0, g, p)[0] - X])
+    return ca.rootfinder("sample_equilibrium", "newton", residual, {"abstol": 1e-10, "max_iter": 100})
+
+
 def sample_equilibrium(cfg: LoopConfig, X_guess, g, p) -> np.ndarray:
     """A fixed point X = loop_sample(X, 0, g, p) by Newton's method (time-invariant p only:
     zero reference and disturbance amplitudes)."""
-    sample = loop_sample(cfg)
-    X = ca.MX.sym("X", sample.size1_in(0))
-    residual = ca.Function("sample_residual", [X], [sample(X, 0.0, g, p)[0] - X])
-    solve = ca.rootfinder("sample_equilibrium", "newton", residual, {"abstol": 1e-10, "max_iter": 100})
-    return np.array(solve(np.asarray(X_guess, float))).ravel()
+    X = sample_equilibrium_solver(cfg)(np.asarray(X_guess, float), g, p)
+    return np.array(X).ravel()
