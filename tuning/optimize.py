@@ -1,15 +1,26 @@
-"""``python -m tuning.optimize``: tune PD and ADRC gains for the minimum MAE inside the domain.
+"""``python -m tuning.optimize``: tune PD and ADRC gains, certified, nominal and robust.
 
-For each controller: the paper's gains are simulated, a multi-start local search
-(``tuning.search``) minimises the smooth MAE surrogate with exact CasADi gradients subject
-to the validity domain, the best feasible result is re-simulated exactly and checked with
-the other integrator, and ``tuned_gains.{json,csv,md,tex}`` are written to ``--out``.
+For each controller and each gain set asked for (``--sets``, default all):
 
-Exit status: 0 done (even if no tuned gains were found: the report says so); 2 bad input
+- ``tuned``: the nominal plant, the design margins of the command line (default none: SPEC 2's
+  validity domain only, the ``paper`` profile), the ADRC's b0 fixed at Table II's 1;
+- ``tuned_b0`` (ADRC only): the same with b0 free;
+- ``robust``: the worst-case (or ``--robust-objective mean``) MAE over an uncertainty set
+  (``--robust``, default the built-in ``practical``) with its margins holding for every member of
+  the check set (``tuning.uncertainty``: corners plus seeded samples).
+
+Each set is found by ``tuning.tuner.tune``: ``--runs`` independent global runs (seeded screening
+and CMA-ES over log-gains through the compiled batch path), each refined by SLSQP with exact
+derivatives and certified by its KKT residual; the winner is re-simulated with CVODES and over a
+horizon twice as long. ``tuned_gains.{json,csv,md,tex}`` are written to ``--out`` as one set.
+
+Exit status: 0 done (even if no certified gains were found: the report says so); 2 bad input
 (one line, nothing written); 1 internal failure; 130 interrupted (nothing written).
 """
 from __future__ import annotations
 
+import math
+import os
 import platform
 import sys
 import time
@@ -19,60 +30,125 @@ import numpy as np
 import scipy
 
 from ehss_sym.cli import _positive_float, _positive_int, check_output_target, debug_enabled
-from ehss_sym.closedloop import LoopConfig
 from ehss_sym.controllers import MODES
 from ehss_sym.errors import InputError
 from ehss_sym.gains import CONTROLLERS, GAIN_NAMES, default_gains, gains_dict, gains_from_vector, gains_vector
-from ehss_sym.integrators import DEFAULT_RTOL, INTEGRATORS
 from ehss_sym.io import OneLineArgumentParser, json_text, run_guarded
 from ehss_sym.linearize import loop_spectral_radius
+from ehss_sym.margins import DesignMargins
 from ehss_sym.scenario import PRESETS, Scenario, load_scenario
 from ehss_sym.simulation import loop_config, simulate
 
 from .limits import stroke_bound_closed_form
-from .objective import EPS_M, TuningProblem
-from .search import make_starts, multistart
+from .objective import EPS_M
+from .problem import KS_RHO
+from .space import SearchSpace, parse_bounds
 from .tables import markdown_text, write_tables
+from .tuner import tune
 
 PROG = "optimize"
-DEFAULT_STARTS = 6
-DEFAULT_MAX_ITER = 150
+SETS = ("tuned", "tuned_b0", "robust")
+DEFAULT_RUNS = 4
+DEFAULT_MAX_ITER = 200
+DEFAULT_EVALS = {"pd": 600, "adrc": 4000}
+"""CMA-ES budget per independent global run (runs, screening included), per controller."""
+ROBUST_EVALS_FACTOR = 0.5
+"""The robust sets' global phase (nominal plant with the set's margins) gets this share of the budget."""
+ROBUST_RUNS = 2
+ROBUST_SAMPLES = 64
+"""Seeded uniform samples of the uncertainty set added to its corners in the robust check set."""
 TUNING_SUBSTEPS = 8
 """RK4 steps per sample while tuning. Tuned loops ride the pressure bounds, where the valve term's
 sqrt has an unbounded derivative: with 4 substeps a longer search exploits the RK4 error (the
-winner then fails the 1e-4 CVODES check) and PD stalls at 111.97-112.03 mm; with 8 every PD
-start reaches 111.9377 mm (measured on the paper scenario)."""
+winner then fails the 1e-4 CVODES check); 8 passes it on the paper scenario."""
+MAX_SUBSTEPS = 256
+MAX_RUNS = 64
+MAX_EVALS = 10**6
+MAX_ITER = 10**5
+
+
+def _margin_fraction(text: str) -> float:
+    import argparse
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not math.isfinite(v) or not 0 <= v < 0.5:
+        raise argparse.ArgumentTypeError(f"{text!r} is not allowed (allowed: a fraction in [0, 0.5))")
+    return v
+
+
+def _nonneg_float(text: str) -> float:
+    import argparse
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not math.isfinite(v) or v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} is not allowed (allowed: a finite number >= 0)")
+    return v
+
+
+def _seed(text: str) -> int:
+    import argparse
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer (allowed: 0 <= seed < 2**32)") from None
+    if not 0 <= v < 2**32:
+        raise argparse.ArgumentTypeError(f"{v} is not allowed (allowed: 0 <= seed < 2**32)")
+    return v
 
 
 def build_parser() -> OneLineArgumentParser:
     p = OneLineArgumentParser(
         prog=PROG, usage="python -m tuning.optimize [options]", allow_abbrev=False,
-        description="Tune PD and ADRC gains for the minimum MAE inside the model's validity domain, with "
-                    "exact CasADi gradients through the simulated closed loop; write tuned_gains.* tables.",
+        description="Tune PD and ADRC gains for the minimum MAE inside the model's validity domain and the "
+                    "design margins: global CMA-ES runs, a certified local phase with exact derivatives, nominal "
+                    "and robust gain sets; write tuned_gains.* tables.",
         epilog="exit status: 0 done; 2 bad input (one line, nothing written); 1 internal failure; "
                "130 interrupted (nothing written).")
     p.add_argument("--scenario", default="paper", metavar="NAME|FILE.toml",
                    help=f"a preset ({', '.join(sorted(PRESETS))}) or a TOML file (default: paper)")
+    p.add_argument("--set", dest="overrides", default=None, metavar="NAME=VALUE,...",
+                   help="override scenario fields or plant parameters by SPEC name")
     p.add_argument("--controller", choices=CONTROLLERS + ("both",), default="both", help="default: both")
+    p.add_argument("--sets", default=",".join(SETS), metavar="LABEL,...",
+                   help=f"gain sets to tune, among {', '.join(SETS)} (default: all; tuned_b0 is ADRC only)")
     p.add_argument("--mode", choices=MODES, default="sampled", help="R9 (default: sampled)")
-    p.add_argument("--integrator", choices=INTEGRATORS, default="rk",
-                   help=f"integrator of the tuning runs: rk (RK4, --substeps per sample, default "
-                        f"{TUNING_SUBSTEPS}) or cvodes (--rtol, default {DEFAULT_RTOL:g}); the winner is checked "
-                        "with the other one at tight tolerance (default: rk)")
-    p.add_argument("--substeps", type=_positive_int, default=TUNING_SUBSTEPS, metavar="N")
-    p.add_argument("--rtol", type=_positive_float("number"), default=DEFAULT_RTOL, metavar="X")
+    p.add_argument("--substeps", type=_positive_int, default=TUNING_SUBSTEPS, metavar="N",
+                   help=f"RK4 steps per sample while tuning (default {TUNING_SUBSTEPS}, at most {MAX_SUBSTEPS}); "
+                        "the winner is checked with CVODES at rtol 1e-10")
     p.add_argument("--horizon", type=_positive_float("number of seconds"), default=None, metavar="SECONDS",
                    help="simulated time [s], a whole number of samples (default: the scenario's)")
-    p.add_argument("--starts", type=_positive_int, default=DEFAULT_STARTS, metavar="N",
-                   help=f"starts per controller: the paper's gains, a grid, then seeded random draws "
-                        f"(default {DEFAULT_STARTS})")
-    p.add_argument("--seed", type=int, default=0, help="seed of the random starts (default 0)")
+    p.add_argument("--runs", "--starts", dest="runs", type=_positive_int, default=DEFAULT_RUNS, metavar="N",
+                   help=f"independent global runs per gain set (default {DEFAULT_RUNS}; robust sets use "
+                        f"min(N, {ROBUST_RUNS}))")
+    p.add_argument("--evals", type=_positive_int, default=None, metavar="N",
+                   help="simulations per global run (default: PD 600, ADRC 4000)")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of every randomised part (default 0)")
     p.add_argument("--max-iter", type=_positive_int, default=DEFAULT_MAX_ITER, metavar="N",
-                   help=f"SLSQP iterations per start (default {DEFAULT_MAX_ITER})")
+                   help=f"SLSQP iterations per answer, a hard limit (default {DEFAULT_MAX_ITER})")
     p.add_argument("--free", default="", metavar="NAME[,NAME]",
                    help="also tune these gains (ADRC's b0 is fixed at Table II's value unless freed)")
-    p.add_argument("--allow-pressure-excursions", action="store_true",
-                   help="drop the pressure bounds [Pr, Ps] (never the chamber-volume one)")
+    p.add_argument("--bounds", default=None, metavar="NAME=LO:HI,...",
+                   help="search box of named gains (absolute values, 0 < LO < HI; see tuning.space)")
+    p.add_argument("--pressure-margin", type=_margin_fraction, default=None, metavar="FRACTION",
+                   help="keep P1, P2 within [Pr + f (Ps-Pr), Ps - f (Ps-Pr)] (default 0)")
+    p.add_argument("--stroke-margin", type=_nonneg_float, default=None, metavar="MM",
+                   help="keep |y| <= V0/A1 - margin [mm] (default 0)")
+    p.add_argument("--current-limit", type=_positive_float("current [A]"), default=None, metavar="AMPS",
+                   help="keep max |i| <= limit (default: none)")
+    p.add_argument("--robust", default="practical", metavar="NAME|FILE.toml",
+                   help="uncertainty set of the robust gain sets (default: the built-in 'practical')")
+    p.add_argument("--robust-objective", choices=("worst", "mean"), default="worst",
+                   help="robust objective over the set: worst-case (default) or mean MAE")
+    p.add_argument("--ks-rho", type=_positive_float("number"), default=KS_RHO, metavar="RHO",
+                   help=f"sharpness of the KS path-constraint aggregate (default {KS_RHO:g})")
+    p.add_argument("--workers", type=_positive_int, default=None, metavar="N",
+                   help="local worker processes of the batch evaluations (default: all cores)")
+    p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                   help="evaluate batches on a Dask cluster (also $EHSS_DASK_SCHEDULER)")
     p.add_argument("--no-compile", action="store_true", help="use CasADi's virtual machine, no C compiler")
     p.add_argument("--out", default="results", metavar="DIR", help="output directory (default: results/)")
     p.add_argument("--json", default=None, metavar="-", help="'-': also print the report JSON on stdout")
@@ -80,17 +156,26 @@ def build_parser() -> OneLineArgumentParser:
     return p
 
 
-def free_gains(controller: str, extra: list[str]) -> tuple[str, ...]:
+def free_gains(controller: str, extra) -> tuple[str, ...]:
     """Tuned gains: all but b0, plus the freed ones (controller order)."""
     names = GAIN_NAMES[controller]
     free = {n for n in names if n != "b0"} | {n for n in extra if n in names}
     return tuple(n for n in names if n in free)
 
 
-def prepare(args) -> dict:
-    import os
+def _margins(args, base: DesignMargins | None = None) -> DesignMargins:
+    base = base or DesignMargins()
+    return DesignMargins(
+        pressure=base.pressure if args.pressure_margin is None else args.pressure_margin,
+        stroke_mm=base.stroke_mm if args.stroke_margin is None else args.stroke_margin,
+        current_limit=base.current_limit if args.current_limit is None else args.current_limit)
 
+
+def prepare(args) -> dict:
     scenario = load_scenario(args.scenario)
+    if args.overrides:
+        from ehss_sym.overrides import apply_overrides, parse_overrides
+        scenario = apply_overrides(scenario, parse_overrides(args.overrides))
     if args.horizon is not None:
         scenario = scenario.with_horizon(args.horizon)
     controllers = CONTROLLERS if args.controller == "both" else (args.controller,)
@@ -99,68 +184,143 @@ def prepare(args) -> dict:
     for n in extra:
         if n not in allowed:
             raise InputError(f"--free: unknown gain {n!r} (allowed: {', '.join(allowed)})")
+    labels = [s.strip() for s in args.sets.split(",") if s.strip()]
+    for s in labels:
+        if s not in SETS:
+            raise InputError(f"--sets: unknown gain set {s!r} (allowed: {', '.join(SETS)})")
+    if not labels:
+        raise InputError(f"--sets: name at least one gain set (allowed: {', '.join(SETS)})")
+    if args.substeps > MAX_SUBSTEPS:
+        raise InputError(f"--substeps {args.substeps} is too large (allowed: 1..{MAX_SUBSTEPS})")
+    if args.runs > MAX_RUNS:
+        raise InputError(f"--runs {args.runs} is too large (allowed: 1..{MAX_RUNS})")
+    if args.evals is not None and args.evals > MAX_EVALS:
+        raise InputError(f"--evals {args.evals} is too large (allowed: 1..{MAX_EVALS})")
+    if args.max_iter > MAX_ITER:
+        raise InputError(f"--max-iter {args.max_iter} is too large (allowed: 1..{MAX_ITER})")
     if args.json not in (None, "-"):
         raise InputError(f"--json {args.json!r}: only '-' is allowed (the files go to --out)")
     if not os.path.isdir(args.out):
         raise InputError(f"--out {args.out!r} is not an existing directory")
     check_output_target(os.path.join(args.out, "tuned_gains.json"), "--out")
-    for c in controllers:  # validates substeps/rtol too
-        loop_config(scenario, c, args.mode, args.integrator, args.substeps, args.rtol, 1e-10)
-    return {"scenario": scenario, "controllers": controllers, "extra": extra}
+    margins = _margins(args)
+    margins.stroke_limit(scenario.params)
+    bounds = parse_bounds(args.bounds, controllers)
+    uset = None
+    if "robust" in labels:
+        from .uncertainty import load_uncertainty
+        uset = load_uncertainty(args.robust)
+        _margins(args, uset.margins).stroke_limit(scenario.params)
+    for c in controllers:
+        loop_config(scenario, c, args.mode, "rk", args.substeps)
+    from ehss_sym.executor import get_executor
+    executor = get_executor(args.workers, args.scheduler)
+    return {"scenario": scenario, "controllers": controllers, "extra": extra, "labels": labels,
+            "margins": margins, "bounds": bounds, "uncertainty": uset, "executor": executor}
 
 
-def gain_set(scenario: Scenario, cfg: LoopConfig, label: str, gains: list[float]) -> dict:
-    """One entry of ``gain_sets``: exact re-simulation and the sampled loop's spectral radius."""
+def gain_set(scenario: Scenario, cfg, label: str, gains: list[float], margins: DesignMargins) -> dict:
+    """One entry of ``gain_sets``: exact re-simulation, spectral radius and stability margins."""
     ctrl = cfg.controller
     g = gains_from_vector(ctrl, gains)
-    r = simulate(scenario, ctrl, g, cfg.mode, cfg.integrator, substeps=cfg.substeps, rtol=cfg.rtol, atol=cfg.atol)
+    r = simulate(scenario, ctrl, g, cfg.mode, "rk", substeps=cfg.substeps)
     rho = loop_spectral_radius(scenario, ctrl, gains, cfg.substeps)
-    return {"controller": ctrl, "label": label, "gains": gains_dict(g), "mae_mm": r.metrics.mae_mm,
-            "steady_mae_mm": r.metrics.steady_mae_mm, "lag_ms": r.metrics.lag_ms, "status": r.status,
-            "stop_time_s": r.domain.stop_time_s, "spectral_radius": rho}
+    entry = {"controller": ctrl, "label": label, "gains": gains_dict(g), "mae_mm": r.metrics.mae_mm,
+             "steady_mae_mm": r.metrics.steady_mae_mm, "lag_ms": r.metrics.lag_ms, "status": r.status,
+             "stop_time_s": r.domain.stop_time_s, "spectral_radius": rho, "design_margins": margins.as_dict()}
+    entry["margins"] = stability_margins(scenario, ctrl, gains)
+    return entry
+
+
+def stability_margins(scenario: Scenario, controller: str, gains) -> dict | None:
+    """Gain/phase/delay margins and Ms of the loop broken at the valve (python-control), if available."""
+    try:
+        from ehss_sym.control_export import loop_margins
+    except ImportError:
+        return None
+    try:
+        return loop_margins(scenario, controller, gains)
+    except (ImportError, InputError):
+        return None
+
+
+def _robust_members(scenario: Scenario, uset, seed: int):
+    from .uncertainty import corners, sample
+    check = corners(scenario, uset) + sample(scenario, uset, ROBUST_SAMPLES, seed)
+    return (scenario,) + tuple(check)
 
 
 def run(args, prep, log) -> dict:
     sc = prep["scenario"]
     t_start = time.perf_counter()
-    gain_sets, starts_out, flags = [], {}, []
+    gain_sets, searches, flags = [], {}, []
+    ex = prep["executor"]
     for ctrl in prep["controllers"]:
-        cfg = loop_config(sc, ctrl, args.mode, args.integrator, args.substeps, args.rtol, 1e-10)
+        cfg = loop_config(sc, ctrl, args.mode, "rk", args.substeps)
         paper = gains_vector(default_gains(ctrl))
-        gain_sets.append(gain_set(sc, cfg, "paper", paper))
-        free = free_gains(ctrl, prep["extra"])
-        problem = TuningProblem(sc, cfg, free, tuple(paper), args.allow_pressure_excursions,
-                                compiled=not args.no_compile)
-        log(f"[{ctrl}] building the objective and its exact derivatives (free gains: {', '.join(free)})")
-        problem.functions
-        # rk problems screen a seeded pool of random draws in one batch (ehss_sym.batch)
-        starts = make_starts(ctrl, paper, args.starts, args.seed,
-                             problem=problem if args.integrator == "rk" else None)
-        result = multistart(problem, starts, args.max_iter, log)
-        starts_out[ctrl] = [r.as_dict(ctrl) for r in result.records]
-        flags += [f"{ctrl}: {f}" for f in result.flags]
-        if result.best is not None:
-            entry = gain_set(sc, cfg, "tuned", result.best.gains)
-            entry.update(start=result.best.start.label, solver_status=result.best.solver_status,
-                         iterations=result.best.iterations, check=result.best.check,
-                         feasible_starts=sum(r.feasible for r in result.records), free=list(free))
+        gain_sets.append(gain_set(sc, cfg, "paper", paper, DesignMargins()))
+        evals = args.evals or DEFAULT_EVALS[ctrl]
+        jobs = []
+        for label in prep["labels"]:
+            if label == "tuned_b0" and ctrl != "adrc":
+                continue
+            free = free_gains(ctrl, prep["extra"] + (["b0"] if label == "tuned_b0" else []))
+            space = SearchSpace.build(ctrl, free, paper, prep["bounds"][ctrl])
+            if label == "robust":
+                uset = prep["uncertainty"]
+                margins = _margins(args, uset.margins)
+                members = _robust_members(sc, uset, args.seed)
+                jobs.append((label, space, margins, members, min(args.runs, ROBUST_RUNS),
+                             max(1, int(evals * ROBUST_EVALS_FACTOR))))
+            else:
+                jobs.append((label, space, prep["margins"], (sc,), args.runs, evals))
+        for label, space, margins, members, runs, ev in jobs:
+            log(f"[{label} {ctrl}] tuning {', '.join(space.free)} over {len(members)} plant(s), margins "
+                f"{margins.as_dict()}: {runs} global runs of {ev} simulations")
+            res = tune(label, space, cfg, members, margins, runs=runs, seed=args.seed, max_evals=ev,
+                       max_iter=args.max_iter, objective=args.robust_objective if label == "robust" else "single",
+                       compiled=not args.no_compile, executor=ex, ks_rho=args.ks_rho, log=log)
+            searches[f"{ctrl}/{label}"] = {
+                "free": list(space.free), "bounds": space.as_dict(), "design_margins": margins.as_dict(),
+                "members": len(members), "wall_s": round(res.wall_s, 2),
+                "global_runs": [{"run": g.run + 1, "seed": g.seed, "best_fitness_mm": g.best_fitness,
+                                 "generations": g.generations, "evaluations": g.evaluations, "stop": g.stop}
+                                for g in res.global_runs],
+                "answers": [a.as_dict(ctrl) for a in res.answers]}
+            flags += [f"{ctrl}: {f}" for f in res.flags]
+            if res.best is None:
+                continue
+            b = res.best
+            entry = gain_set(sc, cfg, label, b.gains, margins)
+            cert = b.certificate.as_dict()
+            entry.update(certificate={k: cert[k] for k in ("converged", "optimality", "tolerance", "method",
+                                                           "iterations")},
+                         termination=cert["reason"], ks_gap=b.ks_gap, free=list(space.free),
+                         agreement={"runs": len(res.global_runs), "within_0.5%": res.agreement},
+                         check=b.check)
+            if label == "robust":
+                entry.update(worst_mae_mm=b.worst_mae_mm, nominal_mae_mm=entry["mae_mm"],
+                             uncertainty_set=prep["uncertainty"].name, robust_objective=args.robust_objective,
+                             check_members=len(members) - 1, active_members=len(b.active_members))
             gain_sets.append(entry)
     bound_mm = 1e3 * stroke_bound_closed_form(sc)
     for s in gain_sets:
-        if s["label"] == "tuned" and s["mae_mm"] is not None and s["mae_mm"] < bound_mm * (1 - 1e-6):
-            flags.append(f"{s['controller']}: tuned MAE {s['mae_mm']:.4f} mm is below the stroke bound "
+        if s["label"] != "paper" and s["mae_mm"] is not None and s["mae_mm"] < bound_mm * (1 - 1e-6):
+            flags.append(f"{s['controller']}: {s['label']} MAE {s['mae_mm']:.4f} mm is below the stroke bound "
                          f"{bound_mm:.4f} mm: a bug")
+    uset = prep["uncertainty"]
     return {
-        "settings": {"scenario": sc.name, "controllers": list(prep["controllers"]), "mode": args.mode,
-                     "integrator": args.integrator, "substeps": args.substeps if args.integrator == "rk" else None,
-                     "rtol": args.rtol if args.integrator == "cvodes" else None, "horizon_s": sc.horizon,
-                     "starts": args.starts, "seed": args.seed, "max_iter": args.max_iter,
-                     "free_extra": prep["extra"], "allow_pressure_excursions": args.allow_pressure_excursions,
+        "settings": {"scenario": sc.name, "controllers": list(prep["controllers"]), "sets": prep["labels"],
+                     "mode": args.mode, "integrator": "rk", "substeps": args.substeps, "horizon_s": sc.horizon,
+                     "runs": args.runs, "evals": args.evals, "seed": args.seed, "max_iter": args.max_iter,
+                     "free_extra": prep["extra"], "design_margins": prep["margins"].as_dict(),
+                     "uncertainty_set": None if uset is None else uset.as_dict(),
+                     "robust_objective": args.robust_objective, "ks_rho": args.ks_rho,
                      "smoothing_eps_m": EPS_M},
         "scenario": sc.as_dict(),
         "stroke_bound_mm": bound_mm,
         "gain_sets": gain_sets,
-        "starts": starts_out,
+        "searches": searches,
         "flags": flags,
         "versions": {"python": platform.python_version(), "casadi": casadi.__version__,
                      "numpy": np.__version__, "scipy": scipy.__version__},

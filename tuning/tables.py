@@ -1,19 +1,61 @@
 """The tuned-gains tables: ``tuned_gains.{json,csv,md,tex}`` from one tuning report.
 
-Per controller: one row per gain (the paper's value beside the tuned one), then one summary
-row per gain set (MAE, steady-state MAE, lag, spectral radius, status). Text is produced in
-memory; ``write_tables`` replaces the files only after every text has been built.
+Per controller: one column per gain set (``paper``, ``tuned``, ``tuned_b0``, ``robust``, those
+present), one row per gain, then summary rows (MAE, worst-case MAE over the uncertainty set for
+``robust``, lag, spectral radius, stability margins, MAE over the plant's limit, certificate,
+agreement of the independent runs). Text is produced in memory; ``write_tables`` writes the four
+files as one set. Wall times appear only in the JSON, so the same inputs and seed give
+byte-identical CSV, Markdown and TeX.
 """
 from __future__ import annotations
 
 import csv
 import io
+import json
 import os
 
-from ehss_sym.io import json_text, write_atomic
+from ehss_sym.io import json_text
 
-SUMMARY_FIELDS = (("mae_mm", "MAE [mm]"), ("steady_mae_mm", "steady MAE [mm]"), ("lag_ms", "lag [ms]"),
-                  ("spectral_radius", "spectral radius"), ("status", "status"), ("stop_time_s", "stop time [s]"))
+LABELS = ("paper", "tuned", "tuned_b0", "robust")
+
+
+def _margin(key):
+    return lambda s: (s.get("margins") or {}).get(key)
+
+
+def _cert(s):
+    c = s.get("certificate")
+    if not c:
+        return None
+    return f"{'converged' if c['converged'] else 'NOT converged'} (KKT {c['optimality']:.1e} <= {c['tolerance']:.0e})" \
+        if c["converged"] else f"NOT converged (KKT {c['optimality']:.1e})"
+
+
+def _agree(s):
+    a = s.get("agreement")
+    return None if not a else f"{a['within_0.5%']}/{a['runs']}"
+
+
+def _ratio(s):
+    return s.get("mae_over_limit")
+
+
+SUMMARY_ROWS = (
+    ("MAE [mm]", lambda s: s.get("mae_mm")),
+    ("worst-case MAE over the set [mm]", lambda s: s.get("worst_mae_mm")),
+    ("steady MAE [mm]", lambda s: s.get("steady_mae_mm")),
+    ("lag [ms]", lambda s: s.get("lag_ms")),
+    ("status", lambda s: s.get("status")),
+    ("stop time [s]", lambda s: s.get("stop_time_s")),
+    ("spectral radius", lambda s: s.get("spectral_radius")),
+    ("gain margin [dB]", _margin("gain_margin_db")),
+    ("phase margin [deg]", _margin("phase_margin_deg")),
+    ("delay margin [s]", _margin("delay_margin_s")),
+    ("sensitivity peak Ms", _margin("sensitivity_peak")),
+    ("MAE / limit", _ratio),
+    ("certificate", _cert),
+    ("runs within 0.5 %", _agree),
+)
 """Summary rows; for a run that stopped (``invalid``/``diverged``) the MAE uses the samples before the stop."""
 
 
@@ -25,36 +67,73 @@ def _fmt(value) -> str:
     return f"{value:.6g}"
 
 
+def attach_limit_ratios(report: dict, limit_path: str) -> None:
+    """Add ``mae_over_limit`` to every gain set from a ``limit.json`` of the same scenario, if present."""
+    if not os.path.isfile(limit_path):
+        return
+    try:
+        with open(limit_path, encoding="utf-8") as fh:
+            lim = json.load(fh)
+        prof = lim["profiles"]["paper"]
+        value = prof.get("verified_mae_mm")
+        same = abs(float(prof.get("horizon_s", -1)) - report["settings"]["horizon_s"]) < 1e-12 \
+            and lim.get("scenario", report["settings"]["scenario"]) == report["settings"]["scenario"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return
+    if not same or not value:
+        return
+    report["limit_mae_mm"] = value
+    for s in report["gain_sets"]:
+        m = s.get("worst_mae_mm") or s.get("mae_mm")
+        s["mae_over_limit"] = None if m is None else m / value
+
+
+def columns(report: dict, ctrl: str) -> list[tuple[str, dict]]:
+    sets = {s["label"]: s for s in report["gain_sets"] if s["controller"] == ctrl}
+    wanted = ["paper"] + [l for l in report["settings"].get("sets", ["tuned"]) if not (l == "tuned_b0" and ctrl != "adrc")]
+    return [(l, sets.get(l)) for l in LABELS if l in wanted]
+
+
 def table_rows(report: dict) -> list[list[str]]:
-    """Rows ``[controller, row, paper, tuned]`` of the tables (strings)."""
+    """Rows ``[controller, row, <one value per gain set>]`` of the tables (strings)."""
     rows = []
     for ctrl in report["settings"]["controllers"]:
-        sets = {s["label"]: s for s in report["gain_sets"] if s["controller"] == ctrl}
-        paper, tuned = sets.get("paper"), sets.get("tuned")
-        for name, value in paper["gains"].items():
-            rows.append([ctrl, name, _fmt(value), _fmt(tuned["gains"][name]) if tuned else "not found"])
-        for key, label in SUMMARY_FIELDS:
-            rows.append([ctrl, label, _fmt(paper[key]), _fmt(tuned[key]) if tuned else "not found"])
+        cols = columns(report, ctrl)
+        paper = cols[0][1]
+        for name in paper["gains"]:
+            rows.append([ctrl, name] + [_fmt(s["gains"][name]) if s else "not found" for _, s in cols])
+        for label, get in SUMMARY_ROWS:
+            rows.append([ctrl, label] + [_fmt(get(s)) if s else "not found" for _, s in cols])
     return rows
 
 
 def csv_text(report: dict) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["controller", "row", "paper", "tuned"])
-    w.writerows(table_rows(report))
+    for ctrl in report["settings"]["controllers"]:
+        w.writerow(["controller", "row"] + [l for l, _ in columns(report, ctrl)])
+        w.writerows(r for r in table_rows(report) if r[0] == ctrl)
     return buf.getvalue()
 
 
 def markdown_text(report: dict) -> str:
     s = report["settings"]
-    lines = [f"# Tuned gains ({s['scenario']}, {s['mode']}, {s['integrator']}, T = {s['horizon_s']:g} s, "
-             f"{s['starts']} starts, seed {s['seed']})", ""]
-    lines.append(f"Stroke bound on the MAE (SPEC 2): {report['stroke_bound_mm']:.4f} mm.")
+    lines = [f"# Tuned gains ({s['scenario']}, {s['mode']}, RK4 x{s['substeps']}, T = {s['horizon_s']:g} s, "
+             f"{s['runs']} global runs per set, seed {s['seed']})", ""]
+    lines.append(f"Stroke bound on the MAE (SPEC 2): {report['stroke_bound_mm']:.4f} mm."
+                 + (f" Limit of the plant (optimal control, `results/limit.json`): {report['limit_mae_mm']:.4f} mm."
+                    if report.get("limit_mae_mm") else ""))
+    u = s.get("uncertainty_set")
+    if u:
+        lines.append(f"`robust`: {s['robust_objective']}-case MAE over the uncertainty set '{u['name']}' "
+                     f"(its corners plus seeded samples), its margins holding on every member; its MAE row is "
+                     f"the nominal plant's.")
     lines.append("")
     for ctrl in s["controllers"]:
-        lines += [f"## {ctrl.upper()}", "", "| | paper | tuned |", "|---|---|---|"]
-        lines += [f"| {r[1]} | {r[2]} | {r[3]} |" for r in table_rows(report) if r[0] == ctrl]
+        cols = columns(report, ctrl)
+        lines += [f"## {ctrl.upper()}", "", "| | " + " | ".join(l for l, _ in cols) + " |",
+                  "|---|" + "---|" * len(cols)]
+        lines += ["| " + " | ".join(r[1:]) + " |" for r in table_rows(report) if r[0] == ctrl]
         lines.append("")
     for flag in report["flags"]:
         lines.append(f"- flag: {flag}")
@@ -67,23 +146,34 @@ def latex_text(report: dict) -> str:
 
     lines = []
     for ctrl in report["settings"]["controllers"]:
-        lines += [r"\begin{tabular}{lrr}", r"\hline", f"{ctrl.upper()} & paper & tuned \\\\", r"\hline"]
-        lines += [f"{esc(r[1])} & {esc(r[2])} & {esc(r[3])} \\\\" for r in table_rows(report) if r[0] == ctrl]
+        cols = columns(report, ctrl)
+        lines += [r"\begin{tabular}{l" + "r" * len(cols) + "}", r"\hline",
+                  f"{ctrl.upper()} & " + " & ".join(esc(l) for l, _ in cols) + r" \\", r"\hline"]
+        lines += [" & ".join(esc(c) for c in r[1:]) + r" \\" for r in table_rows(report) if r[0] == ctrl]
         lines += [r"\hline", r"\end{tabular}", ""]
     return "\n".join(lines)
 
 
-def write_tables(report: dict, out_dir: str) -> list[str]:
-    """Write the four files into ``out_dir``; all texts are built before the first file is replaced."""
-    texts = {
+def table_texts(report: dict) -> dict[str, str]:
+    return {
         "tuned_gains.json": json_text(report),
         "tuned_gains.csv": csv_text(report),
         "tuned_gains.md": markdown_text(report),
         "tuned_gains.tex": latex_text(report),
     }
-    paths = []
-    for name, text in texts.items():
-        path = os.path.join(out_dir, name)
-        write_atomic(path, text)
-        paths.append(path)
-    return paths
+
+
+def write_tables(report: dict, out_dir: str) -> list[str]:
+    """Write the four files into ``out_dir`` as one set (all texts built before the first write)."""
+    texts = table_texts(report)
+    try:
+        from ehss_sym.io import write_output_set
+    except ImportError:  # before the set writer exists: atomic file by file
+        from ehss_sym.io import write_atomic
+        paths = []
+        for name, text in texts.items():
+            path = os.path.join(out_dir, name)
+            write_atomic(path, text)
+            paths.append(path)
+        return paths
+    return write_output_set(out_dir, texts)

@@ -1,0 +1,122 @@
+"""The optimiser machinery against problems with closed-form answers.
+
+- ``local_solve`` + ``certificate`` on a convex quadratic with one linear constraint (the KKT
+  point is solved by hand below), and on one whose optimum lies on a box bound;
+- a point perturbed from the optimum is reported NOT converged;
+- the epigraph (worst-case) form on two quadratics whose minimax point is known;
+- ``global_run`` (screening + CMA-ES) finds the global minimum of a multimodal function whose
+  minimum is known (a Rastrigin-like bowl), the same way with the same seed.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from tuning.globalsearch import global_run
+from tuning.local import KKT_TOL, certificate, local_solve
+from tuning.problem import Values
+
+
+@dataclass(frozen=True)
+class _Space:
+    n: int
+    free: tuple
+
+    def gains(self, u):
+        return list(u)
+
+
+class QuadraticProblem:
+    """J_m(u) = 100 + 50 |u - a_m|^2, constraint u_0 + u_1 <= b (written as (u0 + u1 - b) <= 0)."""
+
+    def __init__(self, centres, b):
+        self.centres = [np.asarray(a, float) for a in centres]
+        self.b = b
+        self.space = _Space(len(self.centres[0]), tuple(f"x{k}" for k in range(len(self.centres[0]))))
+        self.active_rows = np.array([0])
+
+    def member_values(self, u, which=None):
+        which = range(len(self.centres)) if which is None else which
+        u = np.asarray(u, float)
+        J, dJ, c, dc = [], [], [], []
+        for m in which:
+            a = self.centres[m]
+            J.append(100 + 50 * np.sum((u - a) ** 2))
+            dJ.append(100 * (u - a))
+            c.append([u[0] + u[1] - self.b])
+            g = np.zeros((1, len(u)))
+            g[0, :2] = 1.0
+            dc.append(g)
+        n = len(J)
+        return Values(np.array(J), np.array(dJ), np.array(c), np.array(dc), np.zeros((n, 8)), np.zeros((n, 8)))
+
+    def ks_gap(self, values):
+        return 0.0
+
+
+def test_constrained_quadratic_reaches_the_hand_solved_kkt_point_and_is_certified():
+    """min 50|u - (0.8, 0.6)|^2 s.t. u0 + u1 <= 1: by hand, u* = (0.6, 0.4), lambda = 20 (grad J = -20 (1, 1))."""
+    prob = QuadraticProblem([(0.8, 0.6)], 1.0)
+    res = local_solve(prob, [0.1, 0.1], [0], max_iter=100)
+    assert res.certificate.converged, res.certificate
+    assert res.certificate.reason == "converged"
+    np.testing.assert_allclose(res.u, [0.6, 0.4], atol=1e-5)
+    assert res.certificate.optimality <= KKT_TOL
+    assert res.iterations <= 100
+
+
+def test_a_point_perturbed_from_the_optimum_is_not_converged():
+    """0.01 along the constraint from u*: the tangential gradient 50*2*0.01*sqrt(2)/101 >> KKT_TOL."""
+    prob = QuadraticProblem([(0.8, 0.6)], 1.0)
+    cert = certificate(prob, np.array([0.61, 0.39]), [0])
+    assert not cert.converged
+    assert cert.reason == "kkt residual above tolerance"
+    assert cert.optimality > 100 * KKT_TOL
+    infeasible = certificate(prob, np.array([0.61, 0.41]), [0])
+    assert not infeasible.converged and infeasible.reason == "infeasible"
+
+
+def test_optimum_on_a_box_bound_is_certified_with_the_bound_active():
+    """min 50|u - (1.3, 0.2)|^2 over the unit box, constraint inactive (b = 5): u* = (1, 0.2)."""
+    prob = QuadraticProblem([(1.3, 0.2)], 5.0)
+    res = local_solve(prob, [0.5, 0.5], [0], max_iter=100)
+    np.testing.assert_allclose(res.u, [1.0, 0.2], atol=1e-6)
+    assert res.certificate.converged
+    assert "x0 upper bound" in res.certificate.active
+
+
+def test_worst_case_epigraph_of_two_bowls_meets_in_the_middle():
+    """max of two equal bowls centred at (0.2, 0.5) and (0.8, 0.5): the minimax point is (0.5, 0.5)."""
+    prob = QuadraticProblem([(0.2, 0.5), (0.8, 0.5)], 5.0)
+    res = local_solve(prob, [0.3, 0.3], [0, 1], max_iter=200)
+    np.testing.assert_allclose(res.u, [0.5, 0.5], atol=1e-5)
+    assert res.certificate.converged, res.certificate
+    np.testing.assert_allclose(res.values.J, [104.5, 104.5], rtol=1e-8)
+
+
+class _Rastrigin:
+    """f(u) = 10 n + sum (x^2 - 10 cos(2 pi x)), x = 4 (u - 0.37): global minimum 0 at u = 0.37."""
+
+    def __init__(self, n):
+        self.space = _Space(n, ())
+        self.evaluations = 0
+
+    def __call__(self, U):
+        U = np.atleast_2d(U)
+        x = 4 * (U - 0.37)
+        self.evaluations += len(U)
+        return 10 * U.shape[1] + np.sum(x**2 - 10 * np.cos(2 * np.pi * x), axis=1)
+
+
+def test_global_run_finds_the_known_global_minimum_and_repeats_with_the_seed():
+    ev = _Rastrigin(3)
+    runs = [global_run(ev, r, seed=7, max_evals=6000, screen=400) for r in range(3)]
+    best = min(runs, key=lambda g: g.best_fitness)
+    np.testing.assert_allclose(best.best_u, 0.37, atol=2e-3)
+    assert best.best_fitness < 1e-3
+    again = global_run(_Rastrigin(3), 0, seed=7, max_evals=6000, screen=400)
+    assert again.best_fitness == runs[0].best_fitness
+    np.testing.assert_array_equal(again.best_u, runs[0].best_u)
+    assert runs[0].seed != runs[1].seed

@@ -1,0 +1,160 @@
+"""Global phase: seeded screening of the box, then CMA-ES (``cma``) by ask/tell over batches.
+
+Each independent run r (seed derived from the user's seed and r, never from a worker) draws
+``screen`` points uniformly in the unit box (``tuning.space``), evaluates them in one batch through
+the fast path (``ehss_sym.batch``), starts CMA-ES at the best of them with sigma0 = 0.2 of the box,
+and asks for populations that the same batch path evaluates; when CMA-ES stops before the budget
+is spent it restarts from a fresh seeded point with twice the population (IPOP-CMA-ES). The fitness of a gain set is its
+exact MAE [mm] when the run finished inside the margins (SPEC 2's domain plus
+``ehss_sym.margins``); a run that finished outside them costs PENALTY_MM plus the normalised
+violation, a run that stopped early (chamber volume reached zero, non-finite state) costs
+2 PENALTY_MM plus the fraction of the horizon it missed, so CMA-ES is pulled towards the
+domain before it is pulled towards a low MAE. Over several members (robust global phase) the
+fitness is the worst member's.
+
+Why CMA-ES: 2-8 log-gains, a rugged landscape with unstable regions, and no derivative needed;
+scipy's differential_evolution was tried on the same budget (see the closing note of the tuning
+issue): it needs a population of 15 n per generation and reached the same basins more slowly.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ehss_sym.batch import batch_metrics
+from ehss_sym.margins import DesignMargins
+from ehss_sym.scenario import Scenario
+
+from .space import SearchSpace
+
+PENALTY_MM = 1e4
+"""Fitness offset of an infeasible run [mm] (larger than any MAE of a finished run)."""
+SCREEN = 256
+"""Uniform draws screened per independent run before CMA-ES starts."""
+SIGMA0 = 0.3
+"""CMA-ES initial step, as a fraction of the unit box."""
+
+
+def violation(res, k: int, members_params, margins: DesignMargins) -> float:
+    """Normalised worst excess of run k over the margins (<= 0: inside), from a batch's extremes."""
+    par = members_params
+    ext = res.extremes[k]
+    s_lim = margins.stroke_limit(par)
+    lo, hi = margins.pressure_bounds(par)
+    span = par.Ps - par.Pr
+    v = [(ext[0] - s_lim) / par.stroke, (-ext[1] - s_lim) / par.stroke,
+         (ext[2] - hi) / span, (lo - ext[3]) / span, (ext[4] - hi) / span, (lo - ext[5]) / span]
+    if margins.current_limit is not None:
+        i_abs = getattr(res, "i_absmax", None)
+        if i_abs is not None:
+            v.append((i_abs[k] - margins.current_limit) / margins.current_limit)
+    return float(max(v))
+
+
+def fitness_of(res, k: int, member: Scenario, margins: DesignMargins) -> float:
+    """Fitness [mm] of run k of a batch (module docstring)."""
+    n_total = member.n_samples
+    st, mae = res.status[k], res.mae_mm[k]
+    if st in ("invalid", "diverged") or mae is None:
+        return 2 * PENALTY_MM + PENALTY_MM * (1 - res.n_valid[k] / n_total)
+    v = violation(res, k, member.params, margins)
+    if v > 0:
+        return PENALTY_MM + min(v, 10.0) * PENALTY_MM / 10 + mae
+    return float(mae)
+
+
+@dataclass
+class Evaluator:
+    """Batch fitness of unit-box points over the member plants (worst member)."""
+
+    space: SearchSpace
+    cfg: object
+    members: tuple[Scenario, ...]
+    margins: DesignMargins
+    compiled: bool = True
+    executor: object = None
+    evaluations: int = 0
+
+    def __call__(self, U) -> np.ndarray:
+        U = np.atleast_2d(np.asarray(U, float))
+        G = [self.space.gains(u) for u in U]
+        worst = np.full(len(G), -math.inf)
+        mae = np.full(len(G), -math.inf)
+        for m in self.members:
+            kw = {"plants": [m] * len(G)} if m is not self.members[0] else {}
+            if self.executor is not None:
+                kw["executor"] = self.executor
+            res = batch_metrics(self.members[0], self.cfg.controller, G, cfg=self.cfg, compiled=self.compiled, **kw)
+            f = np.array([fitness_of(res, k, m, self.margins) for k in range(len(G))])
+            worst = np.maximum(worst, f)
+        self.evaluations += len(G) * len(self.members)
+        return worst
+
+
+@dataclass
+class GlobalRun:
+    """What one independent global run found (CMA-ES's own termination reason included)."""
+
+    run: int
+    seed: int
+    best_u: np.ndarray
+    best_fitness: float
+    generations: int
+    evaluations: int
+    stop: str
+    """CMA-ES's termination condition(s), e.g. ``tolfun``, ``maxfevals``."""
+
+    @property
+    def feasible(self) -> bool:
+        return self.best_fitness < PENALTY_MM
+
+
+def run_seed(seed: int, run: int) -> int:
+    """Seed of independent run ``run`` (a fixed function of the user's seed and the run index)."""
+    return int(np.random.SeedSequence([seed, run]).generate_state(1)[0] % (2**31 - 2)) + 1
+
+
+def global_run(ev: Evaluator, run: int, seed: int, max_evals: int, x0=None, log=None,
+               screen: int = SCREEN) -> GlobalRun:
+    """One screening + CMA-ES run (module docstring); ``x0`` (unit box) joins the screened points."""
+    import cma
+
+    s = run_seed(seed, run)
+    rng = np.random.default_rng(s)
+    n = ev.space.n
+    U0 = rng.uniform(0.0, 1.0, size=(screen, n))
+    if x0 is not None:
+        U0 = np.vstack([np.clip(np.asarray(x0, float), 0, 1), U0])
+    f0 = ev(U0)
+    k0 = int(np.argmin(f0))
+    best_u, best_f = U0[k0].copy(), float(f0[k0])
+    evals, gen, stops, restarts = len(U0), 0, [], 0
+    popsize = None
+    x_start = best_u
+    while evals < max_evals:
+        opts = {"bounds": [0.0, 1.0], "seed": s + restarts, "verbose": -9, "verb_log": 0, "verb_disp": 0,
+                "maxfevals": max_evals - evals, "tolfun": 1e-7, "tolx": 1e-6}
+        if popsize is not None:
+            opts["popsize"] = popsize
+        es = cma.CMAEvolutionStrategy(x_start, SIGMA0, opts)
+        popsize = es.popsize
+        while not es.stop():
+            X = es.ask()
+            F = ev(np.array(X))
+            es.tell(X, list(F))
+            gen += 1
+            k = int(np.argmin(F))
+            if F[k] < best_f:
+                best_f, best_u = float(F[k]), np.array(X[k], float)
+            if log is not None and gen % 25 == 0:
+                log(gen, best_f)
+        evals += es.countevals
+        stops.append("+".join(sorted(es.stop().keys())) or "none")
+        # IPOP: restart from a fresh seeded point of the box with twice the population
+        restarts += 1
+        popsize *= 2
+        x_start = rng.uniform(0.0, 1.0, size=n)
+    stop = f"{len(stops)} CMA-ES run(s) ({', '.join(stops)})"
+    return GlobalRun(run, s, best_u, best_f, gen, evals, stop)

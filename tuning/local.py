@@ -1,0 +1,256 @@
+"""Local phase: SLSQP with exact derivatives, and the first-order certificate of its answer.
+
+``local_solve`` minimises the surrogate of ``tuning.problem.DesignProblem`` from a global-phase
+point: over one member min J(u) s.t. c(u) + BACKOFF <= 0, over several (robust) the epigraph form
+min t s.t. J_m(u) <= t, c_m(u) + BACKOFF <= 0, always inside the unit box. Each SLSQP call is
+confined to a trust box around the current point (the closed loop turns violent a short step
+outside the feasible set); a call whose answer does not improve the merit (violation, then
+objective) shrinks the box by 4, an answer on the trust-box edge moves and grows it. The
+iteration limit counts SLSQP iterations over all calls and is never exceeded.
+
+``certificate`` is computed from the derivatives alone, independently of SLSQP's own verdict: the
+multipliers of the near-active constraints and bounds by non-negative least squares, then the
+relative KKT residual ||grad f + A^T lambda||_inf / max(1, |f|) (with complementarity
+lambda_i |c_i| in the same scale) in unit-box coordinates. ``converged`` needs it below
+``KKT_TOL``, feasibility within ``FEAS_TOL`` and no trust-box bound active.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.optimize as so
+
+from .problem import DesignProblem, Values
+
+BACKOFF = 1e-6
+"""Every constraint is solved as c + BACKOFF <= 0 (normalised): a winner never rides a bound to the
+solver's tolerance, so its exact re-simulation lies strictly inside (the issue's 'back off')."""
+KKT_TOL = 1e-5
+"""Relative KKT residual of a converged answer. In unit-box coordinates: moving any gain by 1 % of
+its log-box changes the surrogate by less than 1e-7 of its value to first order, far below the
+0.5 % agreement asked of independent runs and the 1e-4 integrator check of the winner."""
+FEAS_TOL = 1e-7
+"""Largest normalised constraint value of a converged answer (BACKOFF is 10x inside it)."""
+ACTIVE_TOL = 1e-4
+"""A constraint (or bound, or epigraph row) within this of its limit enters the KKT system."""
+TRUST0 = 0.02
+"""Initial trust box half-width (fraction of the unit box)."""
+
+
+@dataclass
+class Certificate:
+    """First-order optimality of one answer (recorded as ``certificate`` in tuned_gains.json)."""
+
+    converged: bool
+    optimality: float
+    """Relative KKT residual (module docstring)."""
+    tolerance: float
+    feasibility: float
+    """Largest normalised constraint value (<= 0 feasible)."""
+    active: list[str]
+    method: str
+    iterations: int
+    reason: str
+    """Named termination reason: ``converged``, ``kkt residual above tolerance``, ``infeasible``,
+    ``iteration limit``, ``non-finite evaluation``."""
+
+    def as_dict(self) -> dict:
+        return {"converged": self.converged, "optimality": self.optimality, "tolerance": self.tolerance,
+                "feasibility": self.feasibility, "active": self.active, "method": self.method,
+                "iterations": self.iterations, "reason": self.reason}
+
+
+class _Memo:
+    """Values of the active members at the last u (SLSQP asks for f, g, and their derivatives apart)."""
+
+    def __init__(self, problem: DesignProblem, members):
+        self.problem, self.members = problem, list(members)
+        self.key, self.val, self.count = None, None, 0
+
+    def __call__(self, u) -> Values:
+        key = tuple(np.asarray(u, float))
+        if key != self.key:
+            self.count += 1
+            v = self.problem.member_values(np.asarray(u, float), self.members)
+            if not v.finite:
+                nm, nc, n = len(self.members), len(self.problem.active_rows), len(u)
+                v = Values(np.full(nm, 1e6), np.zeros((nm, n)), np.full((nm, nc), 10.0), np.zeros((nm, nc, n)),
+                           v.qmax, v.ks)
+            self.key, self.val = key, v
+        return self.val
+
+
+def _split(x, n):
+    return x[:n], (x[n] if len(x) > n else None)
+
+
+def _problem_funcs(memo: _Memo, n: int, kind: str):
+    """SLSQP callbacks over x = u (``single``, ``mean``) or x = (u, t) (``worst``, the epigraph)."""
+    epigraph = kind == "worst"
+
+    def f(x):
+        u, t = _split(x, n)
+        return t if epigraph else float(np.mean(memo(u).J))
+
+    def df(x):
+        u, t = _split(x, n)
+        if epigraph:
+            g = np.zeros(n + 1)
+            g[n] = 1.0
+            return g
+        return np.mean(memo(u).dJ, axis=0)
+
+    def cons(x):  # SLSQP: >= 0
+        u, t = _split(x, n)
+        v = memo(u)
+        parts = [-(v.c.ravel() + BACKOFF)]
+        if epigraph:
+            parts.append(t - v.J)
+        return np.concatenate(parts)
+
+    def dcons(x):
+        u, t = _split(x, n)
+        v = memo(u)
+        rows = -v.dc.reshape(-1, n)
+        if epigraph:
+            rows = np.hstack([rows, np.zeros((len(rows), 1))])
+            ep = np.hstack([-v.dJ, np.ones((len(v.J), 1))])
+            rows = np.vstack([rows, ep])
+        return rows
+
+    return f, df, cons, dcons
+
+
+OBJECTIVES = ("single", "worst", "mean")
+"""``single``: one member's J; ``worst``: max over the members (epigraph); ``mean``: their mean."""
+
+
+def _objective_value(v: Values, kind: str) -> float:
+    return float(np.max(v.J)) if kind == "worst" else float(np.mean(v.J))
+
+
+def _merit(v: Values, kind: str) -> tuple[float, float]:
+    """(violation, objective): a point with every c <= -BACKOFF/2 counts as feasible (SLSQP meets its
+    constraints c + BACKOFF <= 0 to about 1e-10, far inside BACKOFF/2)."""
+    return max(0.0, float(np.max(v.c)) + BACKOFF / 2), _objective_value(v, kind)
+
+
+@dataclass
+class LocalResult:
+    u: np.ndarray
+    values: Values
+    iterations: int
+    evaluations: int
+    solver_message: str
+    certificate: Certificate
+
+
+def local_solve(problem: DesignProblem, u0, members=(0,), max_iter: int = 150, kind: str | None = None) -> LocalResult:
+    """Minimise the surrogate over ``members`` (``kind``, default ``single``/``worst``) from u0."""
+    n = problem.space.n
+    members = list(members)
+    kind = kind or ("single" if len(members) == 1 else "worst")
+    epigraph = kind == "worst"
+    memo = _Memo(problem, members)
+    u = np.clip(np.asarray(u0, float), 0.0, 1.0)
+    v = memo(u)
+    merit = _merit(v, kind)
+    delta, total, message = TRUST0, 0, "not started"
+    while total < max_iter and delta > 1e-7:
+        lo, hi = np.maximum(u - delta, 0.0), np.minimum(u + delta, 1.0)
+        x0 = np.append(u, np.max(v.J)) if epigraph else u
+        bounds = list(zip(lo, hi)) + ([(None, None)] if epigraph else [])
+        f, df, cons, dcons = _problem_funcs(memo, n, kind)
+        res = so.minimize(f, x0, jac=df, method="SLSQP", bounds=bounds,
+                          constraints=[{"type": "ineq", "fun": cons, "jac": dcons}],
+                          options={"maxiter": max(1, min(25, max_iter - total)), "ftol": 1e-14})
+        total += max(int(res.nit), 1)
+        message = str(res.message)
+        cand = np.clip(np.asarray(res.x[:n], float), lo, hi)
+        vc = memo(cand)
+        mc = _merit(vc, kind)
+        better = mc[0] < merit[0] or (mc[0] == merit[0] == 0.0 and mc[1] < merit[1])
+        if better:
+            interior = np.all((cand > lo + 1e-9 * delta) | (lo <= 0.0)) and np.all((cand < hi - 1e-9 * delta) | (hi >= 1.0))
+            at_edge = bool(np.any(np.abs(cand - u) > 0.99 * delta)) or not interior
+            u, v, merit = cand, vc, mc
+            if at_edge:
+                delta = min(2 * delta, 0.5)
+                continue
+            if res.success:
+                cert = certificate(problem, u, members, total, trust=(lo, hi), kind=kind)
+                if cert.converged:
+                    return LocalResult(u, v, total, memo.count, message, cert)
+        else:
+            if res.success and merit[0] == 0.0:
+                cert = certificate(problem, u, members, total, trust=(lo, hi), kind=kind)
+                if cert.converged:
+                    return LocalResult(u, v, total, memo.count, message, cert)
+            delta /= 4
+    cert = certificate(problem, u, members, total, kind=kind)
+    if not cert.converged and total >= max_iter and cert.reason == "kkt residual above tolerance":
+        cert.reason = "iteration limit"
+    return LocalResult(u, v, total, memo.count, message, cert)
+
+
+def certificate(problem: DesignProblem, u, members=(0,), iterations: int = 0, trust=None,
+                tolerance: float = KKT_TOL, kind: str | None = None) -> Certificate:
+    """First-order optimality of u (module docstring), from fresh exact derivatives."""
+    members = list(members)
+    n = problem.space.n
+    v = problem.member_values(np.asarray(u, float), members)
+    method = "SLSQP (exact forward-sensitivity gradients), KKT by NNLS multipliers"
+    if not v.finite:
+        return Certificate(False, float("inf"), tolerance, float("inf"), [], method, iterations,
+                           "non-finite evaluation")
+    kind = kind or ("single" if len(members) == 1 else "worst")
+    epigraph = kind == "worst"
+    t = _objective_value(v, kind)
+    scale = max(1.0, abs(t))
+    names = problem.active_rows
+    rows, labels, slack = [], [], []
+    from .problem import QUANTITIES
+
+    for mi, m in enumerate(members):
+        for r, q in enumerate(names):
+            c = float(v.c[mi, r])
+            if c >= -ACTIVE_TOL:
+                g = v.dc[mi, r]
+                rows.append(np.append(g, 0.0) if epigraph else g)
+                labels.append(f"{QUANTITIES[q]}[{m}]")
+                slack.append(abs(c))
+        if epigraph and v.J[mi] >= t - ACTIVE_TOL * scale:
+            rows.append(np.append(v.dJ[mi], -1.0))
+            labels.append(f"J[{m}]")
+            slack.append(abs(t - v.J[mi]) / scale)
+    for k in range(n):
+        for side, lim, sign in (("lower", 0.0, -1.0), ("upper", 1.0, 1.0)):
+            if abs(u[k] - lim) <= 1e-9:
+                e = np.zeros(n + 1 if epigraph else n)
+                e[k] = sign
+                rows.append(e)
+                labels.append(f"{problem.space.free[k]} {side} bound")
+                slack.append(0.0)
+    grad = np.append(np.zeros(n), 1.0) if epigraph else np.mean(v.dJ, axis=0)
+    if rows:
+        A = np.array(rows).T
+        lam, _ = so.nnls(A, -grad)
+        resid = grad + A @ lam
+        comp = max((lam[i] * slack[i] for i in range(len(lam))), default=0.0) / scale
+    else:
+        lam, resid, comp = np.zeros(0), grad, 0.0
+    opt = float(max(np.max(np.abs(resid[:n] if not epigraph else resid)) / scale, comp))
+    feas = float(np.max(v.c))
+    active = [labels[i] for i in range(len(lam)) if lam[i] > 0]
+    trust_active = False
+    if trust is not None:
+        lo, hi = trust
+        trust_active = bool(np.any((np.abs(u - lo) <= 1e-9) & (lo > 0)) or np.any((np.abs(u - hi) <= 1e-9) & (hi < 1)))
+    if feas > FEAS_TOL:
+        reason = "infeasible"
+    elif opt > tolerance or trust_active:
+        reason = "kkt residual above tolerance"
+    else:
+        reason = "converged"
+    return Certificate(reason == "converged", opt, tolerance, feas, active, method, iterations, reason)

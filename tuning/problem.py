@@ -1,0 +1,131 @@
+"""The smooth design problem the local phase solves, over one plant or a set of plants.
+
+For the gains at the unit-box point u (``tuning.space``) and each member plant m:
+
+- J_m(u): the smooth MAE surrogate (1/N) sum_k sqrt(e_k^2 + eps^2) [mm] (``ehss_sym.fastpath``);
+- c_m(u) <= 0: the design constraints on the path, each a Kreisselmeier-Steinhauser aggregate
+  KS(q) = (1/rho) log sum_k exp(rho q_k) over the samples t_1..t_N of a normalised quantity q:
+  y/s and -y/s (s = V0/A1), (P - Pr)/(Ps - Pr) and its negative for P1 and P2, and i, -i,
+  against the margins of ``ehss_sym.margins.DesignMargins``. KS >= max_k q_k, so c_m <= 0 implies
+  the hard path constraint at every sample; the over-estimate is at most log(N)/rho (the
+  conservatism, measured on every solution and recorded as ``ks_gap``).
+
+Nominal tuning has one member; robust tuning minimises t subject to J_m <= t and c_m <= 0 for the
+active members (``tuning.local``). Derivatives are exact: forward sensitivities through the
+discretised loop (the fast-path kernel), chained through g = exp(log lo + u log span).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+
+from ehss_sym.closedloop import LoopConfig
+from ehss_sym.fastpath import KernelSpec, kernel
+from ehss_sym.gains import GAIN_NAMES
+from ehss_sym.margins import DesignMargins
+from ehss_sym.plant import parameter_vector
+from ehss_sym.scenario import Scenario
+
+from .space import SearchSpace
+
+KS_RHO = 1e5
+"""KS sharpness. The over-estimate KS - max is at most log(N)/rho = 8.5e-5 of the normalised range
+(0.06 mm of stroke, 170 Pa) and measured 4.7e-6 at the tuned PD. Smaller values cost MAE: the
+tuned loops' pressures approach Ps and Pr asymptotically (1.2e-4 of the range from the bound over
+hundreds of samples), and at rho = 5000 the aggregate already counts that as a violation, which
+pushed the PD optimum from 111.94 to 121 mm; at rho = 3e4 SLSQP hit its iteration limit, at 1e5
+it converges (KKT 2e-9 in 84 iterations)."""
+QUANTITIES: tuple[str, ...] = ("y_max", "y_min", "P1_max", "P1_min", "P2_max", "P2_min", "i_max", "i_min")
+"""The 8 aggregated path quantities, in the kernel's order (``ks`` output)."""
+
+
+def bounds_of(member: Scenario, margins: DesignMargins) -> np.ndarray:
+    """Upper bound of each normalised quantity of ``QUANTITIES`` for ``member`` (inf: unconstrained)."""
+    par = member.params
+    s_lim = margins.stroke_limit(par) / par.stroke
+    f = margins.pressure
+    b = [s_lim, s_lim, 1 - f, -f, 1 - f, -f]
+    lim = margins.current_limit
+    b += [lim, lim] if lim is not None else [math.inf, math.inf]
+    return np.array(b, float)
+
+
+@dataclass(frozen=True)
+class Values:
+    """Per member: J [mm], dJ/du, c (normalised, <= 0 feasible), dc/du, hard maxima of the quantities."""
+
+    J: np.ndarray
+    dJ: np.ndarray
+    c: np.ndarray
+    dc: np.ndarray
+    qmax: np.ndarray
+    ks: np.ndarray
+
+    @property
+    def finite(self) -> bool:
+        return bool(np.all(np.isfinite(self.J)) and np.all(np.isfinite(self.dJ)) and np.all(np.isfinite(self.c))
+                    and np.all(np.isfinite(self.dc)))
+
+
+@dataclass(frozen=True)
+class DesignProblem:
+    """Minimise the (worst-case) MAE surrogate over ``members`` inside the margins."""
+
+    space: SearchSpace
+    cfg: LoopConfig
+    """Loop structure (controller, mode, rk substeps, N): the same for every member."""
+    members: tuple[Scenario, ...]
+    """Plants the constraints must hold for; members[0] is the nominal one."""
+    margins: DesignMargins = field(default_factory=DesignMargins)
+    ks_rho: float = KS_RHO
+    compiled: bool = True
+
+    @cached_property
+    def active_rows(self) -> np.ndarray:
+        """Indices of the constrained quantities (the current rows only with a current limit)."""
+        return np.array([k for k in range(8) if k < 6 or self.margins.current_limit is not None])
+
+    @cached_property
+    def _kernel(self):
+        names = GAIN_NAMES[self.cfg.controller]
+        sens = tuple(names.index(n) for n in self.space.free)
+        spec = KernelSpec(self.members[0], self.cfg, "objective", sens, param_input=True, ks_rho=self.ks_rho)
+        return kernel(spec, self.compiled)
+
+    @cached_property
+    def _params(self) -> list[np.ndarray]:
+        return [np.asarray(parameter_vector(m), float) for m in self.members]
+
+    @cached_property
+    def _bounds(self) -> list[np.ndarray]:
+        return [bounds_of(m, self.margins) for m in self.members]
+
+    def member_values(self, u, which=None) -> Values:
+        """Values at u for the members ``which`` (indices; default all)."""
+        which = range(len(self.members)) if which is None else which
+        g = np.asarray(self.space.gains(u), float)
+        names = GAIN_NAMES[self.cfg.controller]
+        dg_du = np.array([g[names.index(n)] for n in self.space.free]) * self.space.log_span
+        rows = self.active_rows
+        J, dJ, c, dc, qmax, ks = [], [], [], [], [], []
+        for m in which:
+            out = self._kernel(g=g, p=self._params[m])
+            k = np.array(out["ks"]).ravel()
+            dk = np.array(out["dks"]).reshape(8, -1) * dg_du
+            b = self._bounds[m]
+            scale = np.where(np.arange(8) >= 6, np.where(np.isfinite(b), b, 1.0), 1.0)
+            J.append(float(out["J"]))
+            dJ.append(np.array(out["dJ"]).ravel() * dg_du)
+            c.append(((k - b) / scale)[rows])
+            dc.append((dk / scale[:, None])[rows])
+            qmax.append(np.array(out["qmax"]).ravel())
+            ks.append(k)
+        return Values(np.array(J), np.array(dJ), np.array(c), np.array(dc), np.array(qmax), np.array(ks))
+
+    def ks_gap(self, values: Values) -> float:
+        """Largest KS over-estimate (KS - hard max) over members and constrained quantities."""
+        rows = self.active_rows
+        return float(np.max(values.ks[:, rows] - values.qmax[:, rows]))

@@ -1,0 +1,242 @@
+"""One gain set, tuned: global phase, local phase, certificate, exact checks, and the winner.
+
+``tune`` runs ``runs`` independent global runs (``tuning.globalsearch``), refines each one's best
+point with the certified local phase (``tuning.local``), re-simulates every answer exactly (the
+``metrics`` kernel: exact MAE, status, margins) and picks the winner: the lowest exact MAE among
+the answers that are certified ``converged``, inside the margins and pass the trust checks (the
+other integrator at tight tolerance; a horizon twice as long). It also counts how many
+independent runs reached the winner's value within ``AGREE_RTOL``.
+
+Robust tuning (``members`` = the nominal plant plus the check set of ``tuning.uncertainty``) uses
+scenario exchange: the local phase starts with the nominal plant alone; after each solve every
+member of the check set is re-simulated exactly in one batch, and the members that leave the
+margins or whose MAE exceeds the current worst case join the active set; it stops when no member
+of the check set does (then the worst case over the check set is the one the solver certified).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ehss_sym.batch import batch_metrics
+from ehss_sym.gains import gains_dict, gains_from_vector
+from ehss_sym.margins import DesignMargins
+from ehss_sym.simulation import simulate
+
+from .globalsearch import PENALTY_MM, Evaluator, GlobalRun, fitness_of, global_run, violation
+from .local import Certificate, local_solve
+from .problem import KS_RHO, DesignProblem
+from .space import SearchSpace
+
+AGREE_RTOL = 5e-3
+"""Independent runs agree when their exact MAEs are within 0.5 % of the winner's."""
+TRUST_RTOL = 1e-4
+"""MAE agreement required between the tuning integrator (RK4) and CVODES at rtol 1e-10."""
+LONG_FACTOR = 2.0
+"""The winner is re-simulated over this many tuning horizons and must stay inside the margins."""
+MAX_ROUNDS = 8
+"""Scenario-exchange rounds of robust tuning."""
+NEW_PER_ROUND = 3
+"""Members added to the active set per exchange round (the worst ones first)."""
+
+
+@dataclass
+class Answer:
+    """One refined answer (from one global run)."""
+
+    run: int
+    gains: list[float]
+    certificate: Certificate
+    mae_mm: float | None
+    """Exact MAE on the nominal plant [mm] (tuning integrator)."""
+    status: str
+    inside: bool
+    """Nominal run ``ok`` and inside the margins (every member for robust answers)."""
+    worst_mae_mm: float | None = None
+    """Worst exact MAE over the check set (robust answers) [mm]."""
+    worst_member: int | None = None
+    active_members: list[int] = field(default_factory=list)
+    iterations: int = 0
+    ks_gap: float | None = None
+    check: dict | None = None
+
+    @property
+    def score(self) -> float:
+        return self.worst_mae_mm if self.worst_mae_mm is not None else (self.mae_mm or float("inf"))
+
+    def as_dict(self, controller: str) -> dict:
+        return {"run": self.run, "gains": gains_dict(gains_from_vector(controller, self.gains)),
+                "certificate": self.certificate.as_dict(), "mae_mm": self.mae_mm, "status": self.status,
+                "inside_margins": self.inside, "worst_mae_mm": self.worst_mae_mm,
+                "worst_member": self.worst_member, "active_members": self.active_members,
+                "ks_gap": self.ks_gap, "check": self.check}
+
+
+@dataclass
+class TuneResult:
+    label: str
+    controller: str
+    space: SearchSpace
+    margins: DesignMargins
+    best: Answer | None
+    answers: list[Answer]
+    global_runs: list[GlobalRun]
+    agreement: int
+    """Independent runs whose answer is within AGREE_RTOL of the winner's value."""
+    flags: list[str]
+    wall_s: float
+
+
+def exact_members(space: SearchSpace, cfg, members, gains, margins: DesignMargins, compiled=True, executor=None):
+    """Exact MAE [mm] and (inside margins, status) of one gain set on every member plant."""
+    kw = {"executor": executor} if executor is not None else {}
+    if len(members) > 1:
+        kw["plants"] = list(members)
+    res = batch_metrics(members[0], cfg.controller, [gains] * len(members), cfg=cfg, compiled=compiled, **kw)
+    maes, inside, status = [], [], []
+    for k, m in enumerate(members):
+        f = fitness_of(res, k, m, margins)
+        ok = f < PENALTY_MM and res.status[k] == "ok"
+        maes.append(res.mae_mm[k])
+        inside.append(ok)
+        status.append(res.status[k])
+    return maes, inside, status, res
+
+
+def _sim_inside(r, margins: DesignMargins, params) -> tuple[bool, float]:
+    """Whether a SimResult stayed inside the margins, and its worst normalised excess."""
+    if r.status != "ok":
+        return False, float("inf")
+    lo, hi = margins.pressure_bounds(params)
+    s_lim, span = margins.stroke_limit(params), params.Ps - params.Pr
+    ex = [(float(np.max(np.abs(r.y))) - s_lim) / params.stroke,
+          (float(np.max(r.P1)) - hi) / span, (lo - float(np.min(r.P1))) / span,
+          (float(np.max(r.P2)) - hi) / span, (lo - float(np.min(r.P2))) / span]
+    if margins.current_limit is not None:
+        ex.append((float(np.max(np.abs(r.current))) - margins.current_limit) / margins.current_limit)
+    worst = max(ex)
+    return worst <= 0, worst
+
+
+def trust_check(cfg, scenario, gains, mae_mm: float, margins: DesignMargins) -> dict:
+    """CVODES at rtol 1e-10 agrees to TRUST_RTOL and stays inside; a LONG_FACTOR horizon stays inside."""
+    ctrl = cfg.controller
+    g = gains_from_vector(ctrl, gains)
+    r = simulate(scenario, ctrl, g, cfg.mode, "cvodes", rtol=1e-10, atol=1e-10)
+    m = r.metrics.mae_mm
+    rel = None if m is None or mae_mm is None else abs(m - mae_mm) / abs(mae_mm)
+    inside, excess = _sim_inside(r, margins, scenario.params)
+    long_sc = scenario.with_horizon(round(LONG_FACTOR * scenario.horizon * scenario.fs) / scenario.fs)
+    rl = simulate(long_sc, ctrl, g, cfg.mode, "rk", substeps=cfg.substeps)
+    long_inside, long_excess = _sim_inside(rl, margins, scenario.params)
+    passed = rel is not None and rel <= TRUST_RTOL and inside and long_inside
+    return {"integrator": "cvodes rtol=1e-10", "mae_mm": m, "status": r.status, "rel_diff": rel,
+            "inside_margins": inside, "worst_excess": excess if np.isfinite(excess) else None,
+            "long_horizon_s": long_sc.horizon, "long_status": rl.status, "long_inside_margins": long_inside,
+            "long_mae_mm": rl.metrics.mae_mm, "passed": bool(passed)}
+
+
+def tune(label: str, space: SearchSpace, cfg, members, margins: DesignMargins, *, runs: int, seed: int,
+         max_evals: int, max_iter: int, objective: str = "single", global_members=None, compiled: bool = True,
+         executor=None, ks_rho: float = KS_RHO, x0=None, log=None) -> TuneResult:
+    """Tune one gain set (module docstring). ``members[0]`` is the nominal plant."""
+    t0 = time.perf_counter()
+    say = log or (lambda msg: None)
+    ctrl = cfg.controller
+    members = tuple(members)
+    robust = len(members) > 1
+    gm = tuple(global_members) if global_members else members[:1]
+    ev = Evaluator(space, cfg, gm, margins, compiled, executor)
+    problem = DesignProblem(space, cfg, members, margins, ks_rho, compiled)
+    granted = []
+    for r in range(runs):
+        def glog(gen, f, _r=r):
+            say(f"[{label} {ctrl}] global run {_r + 1}/{runs} generation {gen}: best fitness {f:.4f} mm")
+        g = global_run(ev, r, seed, max_evals, x0=x0 if r == 0 else None, log=glog)
+        granted.append(g)
+        say(f"[{label} {ctrl}] global run {r + 1}/{runs}: {g.generations} generations, {g.evaluations} runs, "
+            f"best {g.best_fitness:.4f} mm ({'feasible' if g.feasible else 'infeasible'}), CMA-ES stop: {g.stop}")
+    answers = []
+    starts = [g for g in granted if g.feasible]
+    if robust:  # the exchange is costly: refine the two best distinct global answers
+        starts = sorted(starts, key=lambda g: g.best_fitness)[:2]
+    for g in starts:
+        a = _refine(problem, g, members, margins, max_iter, objective, compiled, executor, say, label)
+        answers.append(a)
+    if not robust and answers and not any(a.inside and a.certificate.converged for a in answers):
+        inside = sorted((a for a in answers if a.inside), key=lambda a: a.score)
+        if inside:  # polish: one more local phase from the best answer, with a fresh budget
+            a0 = inside[0]
+            g = GlobalRun(a0.run, -1, space.unit(a0.gains), a0.score, 0, 0, "polish")
+            a = _refine(problem, g, members, margins, max_iter, objective, compiled, executor, say, label + " polish")
+            if a.score <= a0.score * (1 + 1e-9):
+                a.run = a0.run
+                answers[answers.index(a0)] = a
+    flags = []
+    best = None
+    for a in sorted((a for a in answers if a.inside and a.certificate.converged), key=lambda a: a.score):
+        a.check = trust_check(cfg, members[0], a.gains, a.mae_mm, margins)
+        if a.check["passed"]:
+            best = a
+            break
+        flags.append(f"{label}: run {a.run + 1}'s answer failed the trust check: {a.check}")
+    if best is None:
+        uncertified = [a for a in answers if a.inside]
+        flags.append(f"{label}: no answer was certified converged, inside the margins and trusted"
+                     + (f" ({len(uncertified)} inside but not certified)" if uncertified else ""))
+    agree = 0
+    if best is not None:
+        agree = sum(1 for a in answers if a.inside and abs(a.score - best.score) <= AGREE_RTOL * best.score)
+    return TuneResult(label, ctrl, space, margins, best, answers, granted, agree, flags, time.perf_counter() - t0)
+
+
+def _refine(problem, g: GlobalRun, members, margins, max_iter, objective, compiled, executor, say, label) -> Answer:
+    """Local phase from one global answer; with several members, scenario exchange (module docstring)."""
+    space, cfg = problem.space, problem.cfg
+    ctrl = cfg.controller
+    u = g.best_u
+    if len(members) == 1:
+        lr = local_solve(problem, u, [0], max_iter, "single")
+        gains = space.gains(lr.u)
+        maes, inside, status, _ = exact_members(space, cfg, members, gains, margins, compiled, executor)
+        say(f"[{label} {ctrl}] run {g.run + 1} local: {lr.iterations} SLSQP iterations, "
+            f"{lr.certificate.reason} (KKT {lr.certificate.optimality:.2e}), exact MAE {_f(maes[0])} mm, "
+            f"{status[0]}{'' if inside[0] else ' (outside the margins)'}")
+        return Answer(g.run, gains, lr.certificate, maes[0], status[0], inside[0], iterations=lr.iterations,
+                      active_members=[0], ks_gap=problem.ks_gap(lr.values))
+    kind = "worst" if objective == "worst" else "mean"
+    active = [0] if kind == "worst" else list(range(min(len(members), 9)))
+    total = 0
+    lr = None
+    for rnd in range(MAX_ROUNDS):
+        lr = local_solve(problem, u, active, max(1, max_iter - total), kind)
+        total += lr.iterations
+        u = lr.u
+        gains = space.gains(u)
+        maes, inside, status, res = exact_members(space, cfg, members, gains, margins, compiled, executor)
+        t = float(np.max(lr.values.J)) if kind == "worst" else None
+        worst = max(range(len(members)), key=lambda k: (maes[k] is not None, maes[k] or 0.0))
+        bad = [k for k in range(len(members)) if not inside[k] and k not in active]
+        bad.sort(key=lambda k: -violation(res, k, members[k].params, margins) if res.status[k] == "ok" else -1e9)
+        new = bad[:NEW_PER_ROUND]
+        if kind == "worst" and worst not in active and maes[worst] is not None and t is not None \
+                and maes[worst] > t * (1 + 1e-3) and len(new) < NEW_PER_ROUND:
+            new.append(worst)
+        say(f"[{label} {ctrl}] run {g.run + 1} exchange round {rnd + 1}: {len(active)} active members, "
+            f"{lr.certificate.reason} (KKT {lr.certificate.optimality:.2e}), worst exact MAE "
+            f"{_f(maes[worst])} mm, {sum(inside)}/{len(members)} members inside the margins")
+        if not new or total >= max_iter:
+            break
+        active += new
+    cert = lr.certificate
+    if not all(inside):
+        cert.converged = False
+        cert.reason = "infeasible: a member of the check set leaves the margins"
+    return Answer(g.run, gains, cert, maes[0], status[0], all(inside), worst_mae_mm=maes[worst], worst_member=worst,
+                  active_members=list(active), iterations=total, ks_gap=problem.ks_gap(lr.values))
+
+
+def _f(x) -> str:
+    return "n/a" if x is None else f"{x:.4f}"
