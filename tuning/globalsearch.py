@@ -4,7 +4,7 @@ Each independent run r (seed derived from the user's seed and r, never from a wo
 ``screen`` points uniformly in the unit box (``tuning.space``), evaluates them in one batch through
 the fast path (``ehss_sym.batch``), starts CMA-ES at the best of them with sigma0 = 0.2 of the box,
 and asks for populations that the same batch path evaluates; when CMA-ES stops before the budget
-is spent it restarts from a fresh seeded point with twice the population (IPOP-CMA-ES). The fitness of a gain set is its
+is spent it restarts from the next-best screened point with twice the population (IPOP-CMA-ES). The fitness of a gain set is its
 exact MAE [mm] when the run finished inside the margins (SPEC 2's domain plus
 ``ehss_sym.margins``); a run that finished outside them costs PENALTY_MM plus the normalised
 violation, a run that stopped early (chamber volume reached zero, non-finite state) costs
@@ -31,9 +31,12 @@ from .space import SearchSpace
 
 PENALTY_MM = 1e4
 """Fitness offset of an infeasible run [mm] (larger than any MAE of a finished run)."""
-SCREEN = 256
+SCREEN = 1024
 """Uniform draws screened per independent run before CMA-ES starts."""
 SIGMA0 = 0.3
+STALL_GENERATIONS = 30
+STALL_RTOL = 1e-3
+"""A CMA-ES run whose best has not improved by 0.1 % in 30 generations is restarted (IPOP)."""
 """CMA-ES initial step, as a fraction of the unit box."""
 
 
@@ -116,6 +119,27 @@ def run_seed(seed: int, run: int) -> int:
     return int(np.random.SeedSequence([seed, run]).generate_state(1)[0] % (2**31 - 2)) + 1
 
 
+def screening_points(space: SearchSpace, rng: np.random.Generator, count: int) -> np.ndarray:
+    """``count`` seeded unit-box points: uniform in the box; for ADRC half of them are members of Gao's
+    bandwidth family (observer, controller and TD bandwidths log-uniform in 10^0.5..10^3.5 rad/s),
+    each gain then scattered by a log-normal factor (sigma 0.7), because most of the ADRC box is
+    unstable at fs = 1 kHz and the family is where stable loops are dense."""
+    U = rng.uniform(0.0, 1.0, size=(count, space.n))
+    if space.controller != "adrc":
+        return U
+    from .bandwidth import adrc_from_bandwidths
+    from ehss_sym.gains import gains_vector
+
+    b0 = space.fixed[0]
+    for j in range(count // 2):
+        w = 10 ** rng.uniform(0.5, 3.5, size=3)
+        g = np.array(gains_vector(adrc_from_bandwidths(w[0], w[1], w[2], b0)), float)
+        g = g * np.exp(rng.normal(0.0, 0.7, size=len(g)))
+        g[0] = b0 * np.exp(rng.normal(0.0, 1.0)) if "b0" in space.free else b0
+        U[2 * j + 1] = np.clip(space.unit(list(g)), 0.0, 1.0)
+    return U
+
+
 def global_run(ev: Evaluator, run: int, seed: int, max_evals: int, x0=None, log=None,
                screen: int = SCREEN) -> GlobalRun:
     """One screening + CMA-ES run (module docstring); ``x0`` (unit box) joins the screened points."""
@@ -124,11 +148,12 @@ def global_run(ev: Evaluator, run: int, seed: int, max_evals: int, x0=None, log=
     s = run_seed(seed, run)
     rng = np.random.default_rng(s)
     n = ev.space.n
-    U0 = rng.uniform(0.0, 1.0, size=(screen, n))
+    U0 = screening_points(ev.space, rng, screen)
     if x0 is not None:
         U0 = np.vstack([np.clip(np.asarray(x0, float), 0, 1), U0])
     f0 = ev(U0)
-    k0 = int(np.argmin(f0))
+    order = np.argsort(f0, kind="stable")
+    k0 = int(order[0])
     best_u, best_f = U0[k0].copy(), float(f0[k0])
     evals, gen, stops, restarts = len(U0), 0, [], 0
     popsize = None
@@ -140,6 +165,7 @@ def global_run(ev: Evaluator, run: int, seed: int, max_evals: int, x0=None, log=
             opts["popsize"] = popsize
         es = cma.CMAEvolutionStrategy(x_start, SIGMA0, opts)
         popsize = es.popsize
+        run_best, since = math.inf, 0
         while not es.stop():
             X = es.ask()
             F = ev(np.array(X))
@@ -148,13 +174,17 @@ def global_run(ev: Evaluator, run: int, seed: int, max_evals: int, x0=None, log=
             k = int(np.argmin(F))
             if F[k] < best_f:
                 best_f, best_u = float(F[k]), np.array(X[k], float)
+            since = 0 if F[k] < run_best * (1 - STALL_RTOL) else since + 1
+            run_best = min(run_best, float(F[k]))
             if log is not None and gen % 25 == 0:
                 log(gen, best_f)
+            if since >= STALL_GENERATIONS:
+                break
         evals += es.countevals
-        stops.append("+".join(sorted(es.stop().keys())) or "none")
-        # IPOP: restart from a fresh seeded point of the box with twice the population
+        stops.append("+".join(sorted(es.stop().keys())) or f"stalled {STALL_GENERATIONS} generations")
+        # IPOP: restart with twice the population from the next-best screened point
         restarts += 1
         popsize *= 2
-        x_start = rng.uniform(0.0, 1.0, size=n)
+        x_start = U0[int(order[restarts % len(order)])]
     stop = f"{len(stops)} CMA-ES run(s) ({', '.join(stops)})"
     return GlobalRun(run, s, best_u, best_f, gen, evals, stop)
