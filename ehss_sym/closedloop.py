@@ -48,6 +48,9 @@ class LoopConfig:
     """CVODES absolute tolerance (``cvodes`` only)."""
     plant: str = "full"
     """``full`` (SPEC section 1) or ``reduced`` (Eq. 15; explanatory scenario only)."""
+    reference: object = None
+    """None or the sine: y_d of Eq. 12 read from p; else a reference spec of ``ehss_sym.reference``
+    baked into the loop (``loop_config`` copies the scenario's)."""
 
     def __post_init__(self) -> None:
         check_controller(self.controller)
@@ -69,13 +72,13 @@ class LoopConfig:
 
 
 @lru_cache(maxsize=None)
-def loop_ode(controller: str, plant: str = "full") -> ca.Function:
+def loop_ode(controller: str, plant: str = "full", ref=None) -> ca.Function:
     """Continuous mode: ``loop_ode(X, g, t, p) -> Xdot`` of plant plus controller (R9)."""
     flow, ode = controller_flow(controller), plant_ode(plant)
     nc = len(CONTROLLER_STATES[(controller, "continuous")])
     X, g = ca.SX.sym("X", 4 + nc), ca.SX.sym("g", len(GAIN_NAMES[controller]))
     t, p = ca.SX.sym("t"), ca.SX.sym("p", len(P_NAMES))
-    yd, yd_dot = reference(t, p)
+    yd, yd_dot = reference(t, p, ref)
     cdot, i = flow(X[4:], X[:4], yd, yd_dot, g)
     f = ca.Function("loop_ode", [X, g, t, p], [ca.vertcat(ode(X[:4], i, t, p), cdot)],
                     ["x", "u", "t", "p"], ["xdot"])
@@ -92,14 +95,14 @@ def loop_sample(cfg: LoopConfig) -> ca.Function:
     g, p = ca.MX.sym("g", ng), ca.MX.sym("p", len(P_NAMES))
     if cfg.mode == "sampled":
         step = make_step(plant_ode(cfg.plant), cfg.integrator, cfg.Ts, cfg.substeps, cfg.rtol, cfg.atol, "plant_step")
-        yd, _ = reference(tk, p)
+        yd, _ = reference(tk, p, cfg.reference)
         c_next, i = controller_step(cfg.controller)(X[4:], X[0], yd, g, cfg.Ts)
         x_next = step(X[:4], i, tk, p)
         X_next = ca.vertcat(x_next, c_next)
     else:
-        step = make_step(loop_ode(cfg.controller, cfg.plant), cfg.integrator, cfg.Ts, cfg.substeps, cfg.rtol, cfg.atol,
+        step = make_step(loop_ode(cfg.controller, cfg.plant, cfg.reference), cfg.integrator, cfg.Ts, cfg.substeps, cfg.rtol, cfg.atol,
                          "loop_step")
-        yd, yd_dot = reference(tk, p)
+        yd, yd_dot = reference(tk, p, cfg.reference)
         _, i = controller_flow(cfg.controller)(X[4:], X[:4], yd, yd_dot, g)
         X_next = step(X, g, tk, p)
     f = ca.Function("loop_sample", [X, tk, g, p], [X_next, i], ["X", "tk", "g", "p"], ["X_next", "i"])

@@ -218,7 +218,7 @@ def _plant_jacobian_sensitivity(cfg: LoopConfig, p, Z, S, E, g, tk, ydn, nx: int
     plant = make_step(plant_ode(cfg.plant), "rk", cfg.Ts, cfg.substeps, name="plant_step")
     x, c, acc = Z[:4], Z[4:nx], Z[nx:]
     Sx, Sc, Sacc = S[:4, :], S[4:nx, :], S[nx:, :]
-    yd, _ = reference(tk, p)
+    yd, _ = reference(tk, p, cfg.reference)
     c_next, i = ctrl(c, x[0], yd, g, cfg.Ts)
     dctrl = ca.jtimes(ca.vertcat(c_next, i), ca.vertcat(c, x[0], g), ca.vertcat(Sc, Sx[0, :], E))
     Sc_next, Si = dctrl[:nx - 4, :], dctrl[nx - 4:, :]
@@ -314,9 +314,9 @@ def kernel_functions(spec: KernelSpec) -> tuple[ca.Function, ca.Function, np.nda
 
 def reference_samples(spec: KernelSpec) -> np.ndarray:
     """y_d(t_k) for k = 1..N [m], as ``tuning.objective`` computes it (numpy)."""
-    sc = spec.scenario
-    t = sample_times(spec.cfg)[1:]
-    return sc.yd_amplitude * np.sin(2 * np.pi * sc.yd_frequency * t)
+    from .reference import reference_values
+
+    return reference_values(spec.scenario, sample_times(spec.cfg)[1:])[0]
 
 
 def vm_kernel(spec: KernelSpec) -> ca.Function:

@@ -69,14 +69,15 @@ def lag(t: np.ndarray, y: np.ndarray, reference, Ts: float) -> float:
 def compute_metrics(t, y, yd, current, P1, P2, stop_index, period_samples, reference, Ts) -> Metrics:
     """Metrics from the sample arrays (index 0 is t_0); samples from ``stop_index`` on are unused.
 
-    ``current[k]`` is i_k, applied from t_k; it exists for k < N.
+    ``current[k]`` is i_k, applied from t_k; it exists for k < N. ``period_samples`` None (a
+    reference without a period): no steady-state MAE and no lag.
     """
     n_total = len(t)
     end = n_total if stop_index is None else stop_index
     err = np.abs(yd[1:end] - y[1:end])
     finished = stop_index is None
     steady = lag_s = None
-    if finished and period_samples <= len(err):
+    if finished and period_samples is not None and period_samples <= len(err):
         steady = _num(np.mean(err[-period_samples:]))
         window = slice(n_total - period_samples, n_total)
         lag_s = _num(lag(t[window], y[window], reference, Ts))

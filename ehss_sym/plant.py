@@ -32,11 +32,20 @@ def unpack(p) -> dict:
     return {name: p[k] for k, name in enumerate(P_NAMES)}
 
 
-def reference(t, p):
-    """Reference y_d(t) = A sin(2 pi f t) (Eq. 12) and its time derivative [m, m/s]."""
-    q = unpack(p)
-    omega = 2 * ca.pi * q["yd_freq"]
-    return q["yd_amp"] * ca.sin(omega * t), q["yd_amp"] * omega * ca.cos(omega * t)
+def reference(t, p, spec=None):
+    """Reference y_d(t) and its time derivative [m, m/s] as expressions of t.
+
+    ``spec`` None or the sine: y_d = A sin(2 pi f t) (Eq. 12) with A, f read from p (``yd_amp``,
+    ``yd_freq``); any other reference spec of ``ehss_sym.reference`` is baked from its numbers
+    (``ehss_sym.reference.reference_expression``).
+    """
+    if spec is None or spec.kind == "sine":
+        q = unpack(p)
+        omega = 2 * ca.pi * q["yd_freq"]
+        return q["yd_amp"] * ca.sin(omega * t), q["yd_amp"] * omega * ca.cos(omega * t)
+    from .reference import reference_expression
+
+    return reference_expression(spec, t, p)
 
 
 def disturbance(t, p):

@@ -3,7 +3,9 @@
 A scenario is the whole numerical set-up of one simulation (SPEC sections 1 and 3).
 The preset ``paper`` is the paper's; a TOML file overrides any field of a preset by
 its SPEC name (a flat table: ``m = 8.0``, ``fs = 500``, ``horizon = 2.0``, and
-optionally ``preset = "paper"`` to name the base).
+optionally ``preset = "paper"`` to name the base). The reference is a table,
+``reference = { kind = "step", amplitude = 0.3, time = 0.1 }`` (kinds and keys:
+``ehss_sym.reference``); the flat keys ``yd_amplitude``/``yd_frequency`` set the default sine.
 """
 from __future__ import annotations
 
@@ -18,6 +20,7 @@ except ModuleNotFoundError:  # Python 3.10
 
 from .errors import InputError
 from .parameters import PARAMETER_NAMES, PlantParameters
+from .reference import SINE, Reference, check_reference, reference_dict, reference_from_table, reference_period
 
 PLANTS: tuple[str, ...] = ("full", "reduced")
 
@@ -36,9 +39,12 @@ class Scenario:
     params: PlantParameters = field(default_factory=PlantParameters)
     """Plant parameters (Table I)."""
     yd_amplitude: float = math.pi / 4
-    """Reference amplitude [m]: y_d = A sin(2 pi f t) (Eq. 12)."""
+    """Reference amplitude [m]: y_d = A sin(2 pi f t) (Eq. 12; the ``sine`` reference only)."""
     yd_frequency: float = 1.0
-    """Reference frequency f [Hz] (Eq. 12)."""
+    """Reference frequency f [Hz] (Eq. 12; the ``sine`` reference only)."""
+    reference: Reference = SINE
+    """Kind of reference y_d(t): the paper's sine (default, amplitude and frequency above) or a step,
+    point-to-point move, multisine or file reference of ``ehss_sym.reference``."""
     fb_amplitude: float = 0.01
     """Disturbance amplitude [m/s^2] added to v' (Eq. 18, R5)."""
     fb_frequency: float = 5.0
@@ -59,8 +65,9 @@ class Scenario:
     def __post_init__(self) -> None:
         if self.plant not in PLANTS:
             raise InputError(f"scenario key 'plant' = {self.plant!r} is not allowed (allowed: {', '.join(PLANTS)})")
+        check_reference(self.reference)
         for f in fields(self):
-            if f.name in ("name", "params", "plant"):
+            if f.name in ("name", "params", "plant", "reference"):
                 continue
             value = getattr(self, f.name)
             if value is None and f.name in ("P1_0", "P2_0"):
@@ -97,9 +104,10 @@ class Scenario:
         return int(round(self.horizon * self.fs))
 
     @property
-    def period_samples(self) -> int:
-        """Samples in one reference period (rounded)."""
-        return int(round(self.fs / self.yd_frequency))
+    def period_samples(self) -> int | None:
+        """Samples in one reference period (rounded); None when the reference is not periodic."""
+        period = reference_period(self)
+        return None if period is None else int(round(self.fs * period))
 
     def initial_state(self) -> tuple[float, float, float, float]:
         """Initial plant state (y, v, P1, P2) with rule R7 for unset pressures."""
@@ -124,8 +132,8 @@ class Scenario:
     def as_dict(self) -> dict:
         """Plain dict of every field (pressures resolved by R7) for JSON output."""
         y, v, P1, P2 = self.initial_state()
-        out = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "params"}
-        out.update(P1_0=P1, P2_0=P2)
+        out = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in ("params", "reference")}
+        out.update(P1_0=P1, P2_0=P2, reference=reference_dict(self))
         out["params"] = {name: getattr(self.params, name) for name in PARAMETER_NAMES}
         return out
 
@@ -150,9 +158,28 @@ def preset(name: str) -> Scenario:
         raise InputError(f"unknown scenario {name!r} (allowed: {', '.join(sorted(PRESETS))} or a .toml file)") from None
 
 
-def with_overrides(base: Scenario, overrides: dict, name: str | None = None) -> Scenario:
-    """``base`` with fields replaced by SPEC name; parameters of Table I and scenario keys alike."""
+def with_overrides(base: Scenario, overrides: dict, name: str | None = None, base_dir=None) -> Scenario:
+    """``base`` with fields replaced by SPEC name; parameters of Table I and scenario keys alike.
+
+    ``reference`` is a table (``ehss_sym.reference.reference_from_table``); a relative reference
+    file is resolved against ``base_dir`` (the TOML file's folder). The flat keys ``yd_amplitude``
+    and ``yd_frequency`` belong to the sine reference only.
+    """
     param_over, scen_over = {}, {}
+    overrides = dict(overrides)
+    reference = base.reference
+    if "reference" in overrides:
+        reference, sine_keys = reference_from_table(overrides.pop("reference"), base_dir)
+        for key, value in sine_keys.items():
+            if key in overrides:
+                raise InputError(f"scenario keys {key!r} and 'reference.{key[3:]}' both set the sine reference: "
+                                 "give one of them")
+            overrides[key] = value
+    if reference.kind != "sine":
+        for key in ("yd_amplitude", "yd_frequency"):
+            if key in overrides:
+                raise InputError(f"scenario key {key!r} applies to the sine reference only, not to kind "
+                                 f"{reference.kind!r} (set the reference table's own keys)")
     for key, value in overrides.items():
         if key in PARAMETER_NAMES:
             param_over[key] = value
@@ -168,7 +195,7 @@ def with_overrides(base: Scenario, overrides: dict, name: str | None = None) -> 
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise InputError(f"scenario key {key!r} must be a number, got {value!r}")
     params = replace(base.params, **{k: float(v) for k, v in param_over.items()})
-    return replace(base, name=name or base.name, params=params, plant=plant,
+    return replace(base, name=name or base.name, params=params, plant=plant, reference=reference,
                    **{k: float(v) for k, v in scen_over.items()})
 
 
@@ -189,4 +216,4 @@ def load_scenario(spec: str | Path) -> Scenario:
     base_name = data.pop("preset", "paper")
     if not isinstance(base_name, str):
         raise InputError(f"scenario key 'preset' must be a string naming a preset, got {base_name!r}")
-    return with_overrides(preset(base_name), data, name=path.stem)
+    return with_overrides(preset(base_name), data, name=path.stem, base_dir=path.resolve().parent)

@@ -18,6 +18,7 @@ from .io import captured_output
 from .integrators import DEFAULT_ATOL, DEFAULT_RTOL, DEFAULT_SUBSTEPS, SIMULATE_INTEGRATOR
 from .metrics import Metrics, compute_metrics
 from .plant import parameter_vector
+from .reference import reference_values
 from .scenario import Scenario, load_scenario
 
 
@@ -182,12 +183,12 @@ def loop_config(scenario: Scenario, controller: str, mode: str = "sampled", inte
                 substeps: int = DEFAULT_SUBSTEPS, rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL) -> LoopConfig:
     """The closed-loop structure for ``scenario`` (its Ts, N and plant) and the given options."""
     return LoopConfig(controller, mode, integrator, scenario.Ts, scenario.n_samples, substeps, rtol, atol,
-                      scenario.plant)
+                      scenario.plant, None if scenario.reference.kind == "sine" else scenario.reference)
 
 
 def initial_loop_state(scenario: Scenario, cfg: LoopConfig) -> list[float]:
     y0, v0, P1, P2 = scenario.initial_state()
-    yd0 = scenario.yd_amplitude * math.sin(0.0)
+    yd0 = float(reference_values(scenario, 0.0)[0])
     return [y0, v0, P1, P2] + initial_controller_state(cfg.controller, cfg.mode, y0, yd0)
 
 
@@ -254,7 +255,7 @@ def simulate(scenario="paper", controller: str = "pd", gains=None, mode: str = "
     cur = cur[: min(end, len(cur))]
 
     def yd_of(tt):
-        return sc.yd_amplitude * np.sin(2 * np.pi * sc.yd_frequency * tt)
+        return reference_values(sc, tt)[0]
 
     yd = yd_of(t)
     metrics = compute_metrics(t, X[:, 0], yd, cur, X[:, 2], X[:, 3], None if dom.stop_index is None else end,

@@ -31,6 +31,7 @@ from ehss_sym.closedloop import LoopConfig, closed_loop, sample_times
 from ehss_sym.fastpath import CONSTRAINT_NAMES, EPS_M as FAST_EPS_M, KernelSpec, kernel
 from ehss_sym.gains import GAIN_NAMES, gains_vector
 from ehss_sym.plant import parameter_vector
+from ehss_sym.reference import reference_values
 from ehss_sym.scenario import Scenario
 from ehss_sym.simulation import initial_loop_state
 
@@ -147,7 +148,7 @@ class TuningProblem:
         X0 = initial_loop_state(sc, cfg)
         X, _ = closed_loop(cfg)(X0, g, parameter_vector(sc))
         t = sample_times(cfg)[1:]
-        yd = sc.yd_amplitude * np.sin(2 * np.pi * sc.yd_frequency * t)
+        yd = reference_values(sc, t)[0]
         e = ca.DM(yd).T - X[0, :]
         J = 1e3 * ca.sum2(ca.sqrt(e**2 + EPS_M**2)) / cfg.n_samples
         par = sc.params
