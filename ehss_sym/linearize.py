@@ -47,13 +47,17 @@ def spectral_radius(cfg: LoopConfig, X0, g, p) -> float:
 
 
 def loop_spectral_radius(scenario, controller: str, gains, substeps: int | None = None) -> float:
-    """Spectral radius of the sampled loop of ``scenario`` at its initial operating point (RK4)."""
+    """Spectral radius of the sampled loop of ``scenario`` at its initial operating point (RK4).
+
+    gains: None (the paper's), a dict, a gains dataclass or a vector, as ``simulate`` takes them.
+    The python-control view of the same loop (poles, margins) is ``ehss_sym.control_export``.
+    """
     from .gains import gains_vector
     from .plant import parameter_vector
-    from .simulation import initial_loop_state, loop_config
+    from .simulation import initial_loop_state, loop_config, resolve_gains
 
     cfg = loop_config(scenario, controller, "sampled", "rk", *(() if substeps is None else (substeps,)))
-    g = gains if isinstance(gains, (list, tuple, np.ndarray)) else gains_vector(gains)
+    g = gains_vector(resolve_gains(controller, gains))
     return spectral_radius(cfg, initial_loop_state(scenario, cfg), list(g), parameter_vector(scenario))
 
 
