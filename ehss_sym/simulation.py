@@ -22,6 +22,12 @@ from .reference import reference_values
 from .scenario import Scenario, load_scenario
 
 
+CONTROLLER_STATE_UNITS: dict[str, tuple[str, str]] = {
+    "e_prev": ("_m", "m"), "v1": ("_m", "m"), "v2": ("_m_per_s", "m/s"), "z1": ("_m", "m"),
+    "z2": ("_m_per_s", "m/s"), "z3": ("_m_per_s2", "m/s^2"), "i_prev": ("", "valve current i")}
+"""Column suffix and unit of each controller state in ``SimResult.to_csv``."""
+
+
 @dataclass
 class SimResult:
     """One run: named arrays on the sample grid t_k = k*Ts (k = 0..N), status and metrics.
@@ -89,6 +95,59 @@ class SimResult:
             "rtol": self.rtol if self.integrator == "cvodes" else None,
             "horizon_s": self.horizon_s,
         }
+
+    def columns(self) -> dict[str, tuple[str, np.ndarray]]:
+        """Column name -> (unit, samples) of :meth:`to_csv`; ``current`` has one sample fewer (i_k, k < N)."""
+        cols = {"t_s": ("s", self.t), "y_d_m": ("m", self.y_d), "y_m": ("m", self.y), "error_m": ("m", self.error),
+                "v_m_per_s": ("m/s", self.v), "P1_Pa": ("Pa", self.P1), "P2_Pa": ("Pa", self.P2),
+                "current": ("valve current i (Eq. 8-10, x_v = kc*i)", self.current)}
+        for name, values in self.controller_states.items():
+            suffix, unit = CONTROLLER_STATE_UNITS.get(name, ("", "-"))
+            cols[name + suffix] = (unit, values)
+        return cols
+
+    def to_csv(self, path) -> None:
+        """Write the run as CSV (atomically): one row per sample t_k, named columns with units.
+
+        Columns: ``t_s`` [s], ``y_d_m``, ``y_m``, ``error_m`` [m], ``v_m_per_s`` [m/s], ``P1_Pa``,
+        ``P2_Pa`` [Pa], ``current`` (i_k, held over [t_k, t_k+1); empty in the last row, where no
+        current is applied), then the controller states (``v1_m``, ``v2_m_per_s``, ``z1_m``,
+        ``z2_m_per_s``, ``z3_m_per_s2``, ``e_prev_m``, ``i_prev``). Numbers in ``repr`` precision
+        (round-trip exact); never NaN.
+        """
+        from .io import write_atomic
+
+        cols = self.columns()
+        names = list(cols)
+        lines = [",".join(names)]
+        for k in range(len(self.t)):
+            cells = []
+            for name in names:
+                values = cols[name][1]
+                cells.append(repr(float(values[k])) if k < len(values) else "")
+            lines.append(",".join(cells))
+        write_atomic(path, "\n".join(lines) + "\n")
+
+    def to_frame(self):
+        """The columns of :meth:`to_csv` as a ``pandas.DataFrame`` (pandas is optional; InputError without it).
+
+        The last row's ``current`` is ``pd.NA`` (nullable ``Float64``), never NaN. Units are in the
+        column names and in ``DataFrame.attrs["units"]``.
+        """
+        try:
+            import pandas as pd
+        except ImportError:
+            raise InputError("SimResult.to_frame needs pandas: pip install pandas (or use to_csv)") from None
+        cols = self.columns()
+        data = {}
+        for name, (_, values) in cols.items():
+            if len(values) == len(self.t):
+                data[name] = np.asarray(values, float)
+            else:
+                data[name] = pd.array(list(map(float, values)) + [None] * (len(self.t) - len(values)), dtype="Float64")
+        frame = pd.DataFrame(data)
+        frame.attrs["units"] = {name: unit for name, (unit, _) in cols.items()}
+        return frame
 
     def summary(self) -> str:
         """A few human-readable lines: status, MAE, lag, extremes."""

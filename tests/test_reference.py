@@ -247,3 +247,24 @@ def test_sine_scenario_is_unchanged():
     assert sc.reference is SINE and loop_config(sc, "pd").reference is None
     t = np.arange(5) * 0.1
     np.testing.assert_array_equal(reference_values(sc, t)[0], sc.yd_amplitude * np.sin(2 * np.pi * t))
+
+
+def test_to_csv_and_to_frame_hold_named_columns_with_units(tmp_path):
+    """CSV rows are the result's arrays exactly (repr round-trips); the last row has no current."""
+    r = simulate(PRESETS["paper"].with_horizon(0.01), "adrc", integrator="rk")
+    path = tmp_path / "run.csv"
+    r.to_csv(path)
+    lines = path.read_text().splitlines()
+    header = lines[0].split(",")
+    assert header[:8] == ["t_s", "y_d_m", "y_m", "error_m", "v_m_per_s", "P1_Pa", "P2_Pa", "current"]
+    assert "z3_m_per_s2" in header and len(lines) == len(r.t) + 1
+    rows = [ln.split(",") for ln in lines[1:]]
+    np.testing.assert_array_equal([float(x[header.index("y_m")]) for x in rows], r.y)
+    np.testing.assert_array_equal([float(x[7]) for x in rows[:-1]], r.current)
+    assert rows[-1][7] == "" and "nan" not in path.read_text().lower()
+    pd = pytest.importorskip("pandas")
+    frame = r.to_frame()
+    assert list(frame.columns) == header and frame.attrs["units"]["P1_Pa"] == "Pa"
+    np.testing.assert_array_equal(frame["P2_Pa"].to_numpy(), r.P2)
+    assert frame["current"].isna().tolist() == [False] * len(r.current) + [True]
+    assert pd.read_csv(path)["t_s"].tolist() == r.t.tolist()
