@@ -40,7 +40,7 @@ def fast_env(monkeypatch):
 
 
 def test_every_notebook_is_a_pair():
-    assert [p.stem for p in SOURCES] == ["01_model", "02_controllers", "03_tuning"]
+    assert [p.stem for p in SOURCES] == ["01_model", "02_controllers", "03_tuning", "04_own_reference"]
     assert sorted(p.stem for p in NOTEBOOKS.glob("*.ipynb")) == [p.stem for p in SOURCES]
 
 
