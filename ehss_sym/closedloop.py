@@ -100,8 +100,8 @@ def loop_sample(cfg: LoopConfig) -> ca.Function:
         x_next = step(X[:4], i, tk, p)
         X_next = ca.vertcat(x_next, c_next)
     else:
-        step = make_step(loop_ode(cfg.controller, cfg.plant, cfg.reference), cfg.integrator, cfg.Ts, cfg.substeps, cfg.rtol, cfg.atol,
-                         "loop_step")
+        step = make_step(loop_ode(cfg.controller, cfg.plant, cfg.reference), cfg.integrator, cfg.Ts, cfg.substeps,
+                         cfg.rtol, cfg.atol, "loop_step")
         yd, yd_dot = reference(tk, p, cfg.reference)
         _, i = controller_flow(cfg.controller)(X[4:], X[:4], yd, yd_dot, g)
         X_next = step(X, g, tk, p)

@@ -242,7 +242,8 @@ def read_reference_csv(path: str | Path) -> tuple[list[float], list[float]]:
             if first_data and not times:  # one header line
                 first_data = False
                 continue
-            raise InputError(f"reference file {str(path)!r} line {lineno}: {','.join(row)!r} is not two numbers") from None
+            raise InputError(f"reference file {str(path)!r} line {lineno}: {','.join(row)!r} is not two numbers"
+                             ) from None
         first_data = False
         times.append(t)
         values.append(v)
