@@ -268,3 +268,32 @@ def test_to_csv_and_to_frame_hold_named_columns_with_units(tmp_path):
     np.testing.assert_array_equal(frame["P2_Pa"].to_numpy(), r.P2)
     assert frame["current"].isna().tolist() == [False] * len(r.current) + [True]
     assert pd.read_csv(path)["t_s"].tolist() == r.t.tolist()
+
+
+hypothesis = pytest.importorskip("hypothesis")
+st = hypothesis.strategies
+_num = st.floats(-1.0, 1.0, allow_nan=False)
+_pos = st.floats(0.01, 2.0, allow_nan=False)
+_refs = st.one_of(
+    st.builds(StepReference, _num, st.floats(0.0, 1.0)),
+    st.builds(PointToPointReference, _num, _pos, st.floats(0.0, 1.0), _num, st.sampled_from(["quintic", "cycloidal"])),
+    st.integers(1, 4).flatmap(lambda n: st.builds(
+        MultisineReference, st.lists(_num, min_size=n, max_size=n), st.lists(_pos, min_size=n, max_size=n),
+        st.lists(_num, min_size=n, max_size=n))),
+    st.lists(st.tuples(st.floats(0.001, 0.5), _num), min_size=2, max_size=20).map(
+        lambda rows: FileReference(tuple(np.cumsum([r[0] for r in rows]) - rows[0][0]), tuple(r[1] for r in rows))),
+)
+
+
+@hypothesis.settings(max_examples=40, deadline=None)
+@hypothesis.given(ref=_refs, t=st.lists(st.floats(-0.5, 3.0, allow_nan=False), min_size=1, max_size=8))
+def test_numeric_and_symbolic_references_agree_for_any_spec(ref, t):
+    """For any spec of any kind and any times: the numpy and the CasADi definitions give the same y_d
+    and y_d' (to rounding; 1e-9 relative to the spec's scale of amplitudes and frequencies)."""
+    sc = replace(PRESETS["paper"], reference=ref)
+    ts = ca.SX.sym("t")
+    f = ca.Function("f", [ts], list(reference_expression(ref, ts)))
+    yd, yd_dot = reference_values(sc, np.array(t))
+    sym = np.array([[float(v) for v in f(x)] for x in t])
+    np.testing.assert_allclose(sym[:, 0], yd, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(sym[:, 1], yd_dot, rtol=1e-9, atol=1e-9)
