@@ -22,10 +22,14 @@ Linearisation (sampled mode, R9), all discrete with ``dt = Ts``:
   loop is the negative-feedback loop 1/(1 + L) of python-control's conventions
   (``stability_margins``, ``nyquist_plot``).
 
-Operating point (``operating_point``): ``"initial"`` (default), the R7 force-balance state with
-zero error and i = 0 at t = 0, the point of the project's spectral radius; or ``"equilibrium"``,
-the fixed point of the sampled loop with the reference and disturbance switched off
-(``ehss_sym.linearize.sample_equilibrium``), which differs from R7 only by the leakage Ct. At i = 0
+Operating point (``operating_point``), always with the reference (of any kind) switched off, so
+the margins do not depend on the reference: ``"initial"`` (default), the R7 force-balance state
+with zero error and i = 0 at t = 0, the point of the project's spectral radius (the RK4 stages of
+that first sample see the disturbance, as there); or ``"equilibrium"``, the fixed point of the
+sampled loop without reference and disturbance (``ehss_sym.linearize.sample_equilibrium``),
+where the valve feeds the leakage Ct (i != 0, so the
+flow-pressure slope of the valve adds damping: the paper PD's phase margin is 70 deg there
+against 91 deg at R7). At i = 0
 the valve term is taken on its i >= 0 side (s(0) = 1, R3), as in ``ehss_sym.linearize``.
 
 Margins (:func:`loop_margins`) come from ``control.stability_margins`` on L: gain margin [dB],
@@ -38,12 +42,13 @@ loop for the delay margin) is None.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import casadi as ca
 import numpy as np
 
 from .errors import InputError
+from .reference import SINE
 
 PRESSURE_SCALE = 1e6
 """Pressures of the exported plant states are in MPa (Pa / PRESSURE_SCALE)."""
@@ -86,19 +91,16 @@ class LoopSystems:
     """Sampling period [s]."""
 
 
-def _operating_point(scenario, cfg, g, p, operating_point: str) -> np.ndarray:
+def _operating_point(quiet, cfg, g, p, operating_point: str) -> np.ndarray:
+    """X* of ``quiet`` (the scenario with y_d = 0 and no disturbance): R7 state, or the loop's fixed point."""
     from .simulation import initial_loop_state
 
-    X0 = np.asarray(initial_loop_state(scenario, cfg), float)
+    X0 = np.asarray(initial_loop_state(quiet, cfg), float)
     if operating_point == "initial":
         return X0
-    from dataclasses import replace
-
     from .linearize import sample_equilibrium
-    from .plant import parameter_vector
 
-    quiet = replace(scenario, yd_amplitude=0.0, fb_amplitude=0.0)
-    return sample_equilibrium(cfg, X0, g, parameter_vector(quiet))
+    return sample_equilibrium(cfg, X0, g, p)
 
 
 def _plant_matrices(scenario, cfg, x0, p, method: str):
@@ -136,9 +138,12 @@ def loop_systems(scenario, controller: str, gains=None, operating_point: str = "
         raise InputError(f"unknown plant method {plant_method!r} (allowed: {', '.join(PLANT_METHODS)})")
     sc = resolve_scenario(scenario)
     g = gains_vector(resolve_gains(controller, gains))
-    cfg = loop_config(sc, controller, "sampled", "rk")
-    p = parameter_vector(sc)
-    X = _operating_point(sc, cfg, g, p, operating_point)
+    # at rest: the reference (any kind) is off; the disturbance too for the (time-invariant) equilibrium
+    quiet = replace(sc, reference=SINE, yd_amplitude=0.0,
+                    fb_amplitude=0.0 if operating_point == "equilibrium" else sc.fb_amplitude)
+    cfg = loop_config(quiet, controller, "sampled", "rk")
+    p = parameter_vector(quiet)
+    X = _operating_point(quiet, cfg, g, p, operating_point)
     Ts = cfg.Ts
     A, B = _plant_matrices(sc, cfg, X[:4], p, plant_method)
     keep = [0, 1] if cfg.plant == "reduced" else [0, 1, 2, 3]

@@ -50,11 +50,19 @@ def loop_spectral_radius(scenario, controller: str, gains, substeps: int | None 
     """Spectral radius of the sampled loop of ``scenario`` at its initial operating point (RK4).
 
     gains: None (the paper's), a dict, a gains dataclass or a vector, as ``simulate`` takes them.
-    The python-control view of the same loop (poles, margins) is ``ehss_sym.control_export``.
+    A reference other than the sine is switched off first, so the point stays the one above (zero
+    error, i = 0) whatever y_d(0) is. The python-control view of the same loop (poles, margins) is
+    ``ehss_sym.control_export``.
     """
+    from dataclasses import replace
+
     from .gains import gains_vector
     from .plant import parameter_vector
+    from .reference import SINE
     from .simulation import initial_loop_state, loop_config, resolve_gains
+
+    if scenario.reference.kind != "sine":
+        scenario = replace(scenario, reference=SINE, yd_amplitude=0.0)
 
     cfg = loop_config(scenario, controller, "sampled", "rk", *(() if substeps is None else (substeps,)))
     g = gains_vector(resolve_gains(controller, gains))

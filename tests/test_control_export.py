@@ -159,3 +159,18 @@ def test_plot_loop_bode_writes_a_png(tmp_path):
     fig = plot_loop_bode("paper", {"PD": ("pd", None), "ADRC": ("adrc", None)}, path)
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert len(fig.axes) == 3
+
+
+def test_margins_do_not_depend_on_the_reference():
+    """The loop is linearised at rest with the reference off: a step scenario gives the sine's margins."""
+    from ehss_sym.reference import StepReference
+
+    step = replace(PRESETS["paper"], reference=StepReference(0.3, 0.0))
+    assert loop_margins(step, "adrc") == loop_margins("paper", "adrc")
+
+
+def test_spectral_radius_is_taken_at_rest_for_any_reference():
+    from ehss_sym.reference import StepReference
+
+    step = replace(PRESETS["paper"], reference=StepReference(0.3, 0.0))
+    assert loop_spectral_radius(step, "pd", {"Kp": 20.0}) == loop_spectral_radius(PRESETS["paper"], "pd", {"Kp": 20.0})
