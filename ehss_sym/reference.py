@@ -80,6 +80,7 @@ class StepReference:
     def __post_init__(self) -> None:
         _check_number("amplitude", self.amplitude)
         _check_number("time", self.time, minimum=0.0)
+        _as_floats(self, ("amplitude", "time"))
 
     def as_dict(self) -> dict:
         return {"kind": self.kind, "amplitude": self.amplitude, "time": self.time}
@@ -106,6 +107,7 @@ class PointToPointReference:
         _check_number("duration", self.duration, positive=True)
         _check_number("time", self.time, minimum=0.0)
         _check_number("start", self.start)
+        _as_floats(self, ("distance", "duration", "time", "start"))
         if self.profile not in PROFILES:
             raise InputError(f"scenario key 'reference.profile' = {self.profile!r} is not allowed "
                              f"(allowed: {', '.join(PROFILES)})")
@@ -132,9 +134,9 @@ class MultisineReference:
             value = getattr(self, name)
             if not isinstance(value, (list, tuple)):
                 raise InputError(f"scenario key 'reference.{name}' must be a list of numbers, got {value!r}")
-            object.__setattr__(self, name, tuple(value))
             for x in value:
                 _check_number(name, x, positive=name == "frequencies", what="a list of")
+            object.__setattr__(self, name, tuple(float(x) for x in value))
         if not self.amplitudes:
             raise InputError("scenario key 'reference.amplitudes' must be a non-empty list of numbers")
         if not self.phases:
@@ -206,6 +208,12 @@ Reference = Union[SineReference, StepReference, PointToPointReference, Multisine
 REFERENCE_CLASSES = (SineReference, StepReference, PointToPointReference, MultisineReference, FileReference)
 SINE = SineReference()
 """The paper's reference (Eq. 12); the default of every scenario."""
+
+
+def _as_floats(obj, names: tuple[str, ...]) -> None:
+    """Store the (checked) numeric fields of a frozen spec as floats (TOML integers included)."""
+    for name in names:
+        object.__setattr__(obj, name, float(getattr(obj, name)))
 
 
 def _check_number(name: str, value, positive: bool = False, minimum: float | None = None, what: str = "") -> None:
