@@ -61,6 +61,7 @@ FRD_POINTS = 4000
 """Points of the log-spaced margin grid (the spline of python-control's FRD interpolates between them)."""
 MARGIN_KEYS: tuple[str, ...] = ("gain_margin_db", "phase_margin_deg", "delay_margin_s", "delay_margin_samples",
                                 "sensitivity_peak")
+"""The margins of :func:`loop_margins` (each a float or None), e.g. for a gain set's ``margins`` record."""
 
 
 def require_control():
@@ -176,11 +177,6 @@ def loop_systems(scenario, controller: str, gains=None, operating_point: str = "
     return LoopSystems(P, K, L, closed, X, Ts)
 
 
-def _finite_or_none(x) -> float | None:
-    x = float(x)
-    return x if math.isfinite(x) else None
-
-
 def frequency_grid(Ts: float, n_points: int = FRD_POINTS) -> np.ndarray:
     """Log-spaced frequencies [rad/s] from ``FRD_W_MIN`` to just below the Nyquist frequency pi/Ts."""
     return np.logspace(math.log10(FRD_W_MIN), math.log10(math.pi / Ts * (1 - 1e-6)), n_points)
@@ -212,10 +208,10 @@ def loop_margins(scenario, controller: str, gains=None, operating_point: str = "
     ct = require_control()
     if method not in MARGIN_METHODS:
         raise InputError(f"unknown margin method {method!r} (allowed: {', '.join(MARGIN_METHODS)})")
-    sys = loop_systems(scenario, controller, gains, operating_point, plant_method)
-    L = sys.loop
+    systems = loop_systems(scenario, controller, gains, operating_point, plant_method)
+    L = systems.loop
     if method == "frd":
-        w = frequency_grid(sys.Ts)
+        w = frequency_grid(systems.Ts)
         L = ct.FRD(loop_response(L, w), w, smooth=True)
     gms, pms, sms, wpcs, wgcs, _ = (np.atleast_1d(np.asarray(a, float)) for a in
                                     ct.stability_margins(L, returnall=True, method="poly"))
@@ -231,7 +227,7 @@ def loop_margins(scenario, controller: str, gains=None, operating_point: str = "
     sm = float(np.min(sms)) if len(sms) else math.inf
     if method == "frd":  # python-control looks for interior minima of |1 + L| only: add the grid's ends
         sm = min(sm, float(np.min(np.abs(1 + np.asarray(L.frdata).ravel()))))
-    poles = np.linalg.eigvals(sys.closed_loop.A)
+    poles = np.linalg.eigvals(systems.closed_loop.A)
     rho = float(np.max(np.abs(poles)))
     stable = rho < 1.0
     delay_s = None
@@ -243,7 +239,7 @@ def loop_margins(scenario, controller: str, gains=None, operating_point: str = "
         "gain_margin_db": gm_db,
         "phase_margin_deg": pm_deg,
         "delay_margin_s": delay_s,
-        "delay_margin_samples": None if delay_s is None else delay_s / sys.Ts,
+        "delay_margin_samples": None if delay_s is None else delay_s / systems.Ts,
         "sensitivity_peak": None if not (math.isfinite(sm) and sm > 0) else 1.0 / sm,
         "phase_crossover_rad_s": wpc,
         "gain_crossover_rad_s": wgc,
