@@ -18,7 +18,14 @@ from .io import captured_output
 from .integrators import DEFAULT_ATOL, DEFAULT_RTOL, DEFAULT_SUBSTEPS, SIMULATE_INTEGRATOR
 from .metrics import Metrics, compute_metrics
 from .plant import parameter_vector
+from .reference import reference_values
 from .scenario import Scenario, load_scenario
+
+
+CONTROLLER_STATE_UNITS: dict[str, tuple[str, str]] = {
+    "e_prev": ("_m", "m"), "v1": ("_m", "m"), "v2": ("_m_per_s", "m/s"), "z1": ("_m", "m"),
+    "z2": ("_m_per_s", "m/s"), "z3": ("_m_per_s2", "m/s^2"), "i_prev": ("", "valve current i")}
+"""Column suffix and unit of each controller state in ``SimResult.to_csv``."""
 
 
 @dataclass
@@ -88,6 +95,59 @@ class SimResult:
             "rtol": self.rtol if self.integrator == "cvodes" else None,
             "horizon_s": self.horizon_s,
         }
+
+    def columns(self) -> dict[str, tuple[str, np.ndarray]]:
+        """Column name -> (unit, samples) of :meth:`to_csv`; ``current`` has one sample fewer (i_k, k < N)."""
+        cols = {"t_s": ("s", self.t), "y_d_m": ("m", self.y_d), "y_m": ("m", self.y), "error_m": ("m", self.error),
+                "v_m_per_s": ("m/s", self.v), "P1_Pa": ("Pa", self.P1), "P2_Pa": ("Pa", self.P2),
+                "current": ("valve current i (Eq. 8-10, x_v = kc*i)", self.current)}
+        for name, values in self.controller_states.items():
+            suffix, unit = CONTROLLER_STATE_UNITS.get(name, ("", "-"))
+            cols[name + suffix] = (unit, values)
+        return cols
+
+    def to_csv(self, path) -> None:
+        """Write the run as CSV (atomically): one row per sample t_k, named columns with units.
+
+        Columns: ``t_s`` [s], ``y_d_m``, ``y_m``, ``error_m`` [m], ``v_m_per_s`` [m/s], ``P1_Pa``,
+        ``P2_Pa`` [Pa], ``current`` (i_k, held over [t_k, t_k+1); empty in the last row, where no
+        current is applied), then the controller states (``v1_m``, ``v2_m_per_s``, ``z1_m``,
+        ``z2_m_per_s``, ``z3_m_per_s2``, ``e_prev_m``, ``i_prev``). Numbers in ``repr`` precision
+        (round-trip exact); never NaN.
+        """
+        from .io import write_atomic
+
+        cols = self.columns()
+        names = list(cols)
+        lines = [",".join(names)]
+        for k in range(len(self.t)):
+            cells = []
+            for name in names:
+                values = cols[name][1]
+                cells.append(repr(float(values[k])) if k < len(values) else "")
+            lines.append(",".join(cells))
+        write_atomic(path, "\n".join(lines) + "\n")
+
+    def to_frame(self):
+        """The columns of :meth:`to_csv` as a ``pandas.DataFrame`` (pandas is optional; InputError without it).
+
+        The last row's ``current`` is ``pd.NA`` (nullable ``Float64``), never NaN. Units are in the
+        column names and in ``DataFrame.attrs["units"]``.
+        """
+        try:
+            import pandas as pd
+        except ImportError:
+            raise InputError("SimResult.to_frame needs pandas: pip install pandas (or use to_csv)") from None
+        cols = self.columns()
+        data = {}
+        for name, (_, values) in cols.items():
+            if len(values) == len(self.t):
+                data[name] = np.asarray(values, float)
+            else:
+                data[name] = pd.array(list(map(float, values)) + [None] * (len(self.t) - len(values)), dtype="Float64")
+        frame = pd.DataFrame(data)
+        frame.attrs["units"] = {name: unit for name, (unit, _) in cols.items()}
+        return frame
 
     def summary(self) -> str:
         """A few human-readable lines: status, MAE, lag, extremes."""
@@ -182,12 +242,12 @@ def loop_config(scenario: Scenario, controller: str, mode: str = "sampled", inte
                 substeps: int = DEFAULT_SUBSTEPS, rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL) -> LoopConfig:
     """The closed-loop structure for ``scenario`` (its Ts, N and plant) and the given options."""
     return LoopConfig(controller, mode, integrator, scenario.Ts, scenario.n_samples, substeps, rtol, atol,
-                      scenario.plant)
+                      scenario.plant, None if scenario.reference.kind == "sine" else scenario.reference)
 
 
 def initial_loop_state(scenario: Scenario, cfg: LoopConfig) -> list[float]:
     y0, v0, P1, P2 = scenario.initial_state()
-    yd0 = scenario.yd_amplitude * math.sin(0.0)
+    yd0 = float(reference_values(scenario, 0.0)[0])
     return [y0, v0, P1, P2] + initial_controller_state(cfg.controller, cfg.mode, y0, yd0)
 
 
@@ -254,7 +314,7 @@ def simulate(scenario="paper", controller: str = "pd", gains=None, mode: str = "
     cur = cur[: min(end, len(cur))]
 
     def yd_of(tt):
-        return sc.yd_amplitude * np.sin(2 * np.pi * sc.yd_frequency * tt)
+        return reference_values(sc, tt)[0]
 
     yd = yd_of(t)
     metrics = compute_metrics(t, X[:, 0], yd, cur, X[:, 2], X[:, 3], None if dom.stop_index is None else end,
