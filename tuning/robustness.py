@@ -1,0 +1,530 @@
+"""``python -m tuning.robustness``: seeded Monte Carlo of every gain set over an uncertain plant.
+
+For every gain set of a ``tuned_gains.json`` (``gain_sets``: controller, label, gains), the
+closed loop is run on ``--samples`` plants drawn uniformly from an uncertainty set
+(``tuning.uncertainty``; default ``practical``). A run is **ok** when its status is ``ok``
+(R8) AND the set's margins held over the whole horizon: both pressures within
+[Pr + f (Ps - Pr), Ps - f (Ps - Pr)], max |y| <= V0/A1 - stroke margin, max |i| <= the current
+limit (if any), each with the member's own Ps, Pr, V0, A1.
+
+Outputs (``--out``, default ``results/``), written together after every run finished:
+
+- ``robustness.json``: per gain set ``controller``, ``label``, ``samples``, ``fraction_ok``, the
+  counts by status, ``mae_mm_p50/p95/max`` over the runs that finished the horizon, the smallest
+  margins left, max |i|, and the worst sample (its drawn values);
+- ``robustness.md``: the same as a table and a plain verdict per gain set;
+- ``robustness_runs.csv``: one row per run (drawn values, status, MAE, margins left, max |i|);
+- ``figures/robustness.png``: the MAE distribution per gain set, failures marked.
+
+Reproducible: the plants are drawn in this process (``tuning.uncertainty.draws``, one fixed
+order), the runs are cut into chunks of ``CHUNK`` plants (independent of ``--workers``) and
+evaluated through ``ehss_sym.executor.get_executor``; every run is deterministic, so the files are
+byte-identical for any number of workers. No wall time goes into the files.
+
+Evaluation: the fast path of ``ehss_sym.batch.batch_metrics`` (fixed-step RK4, ``--substeps`` per
+sample, as the tuner uses); see ``evaluate_members``.
+
+Exit status: 0 done (whatever the fraction ok); 2 bad input (one line, nothing written);
+1 internal failure; 130 interrupted (nothing written).
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass
+
+import casadi
+import numpy as np
+
+from ehss_sym import batch as ebatch
+from ehss_sym import io as eio
+from ehss_sym.cli import _positive_float, _positive_int, debug_enabled
+from ehss_sym.controllers import MODES
+from ehss_sym.errors import InputError
+from ehss_sym.executor import get_executor
+from ehss_sym.gains import CONTROLLERS, gains_dict, gains_vector, make_gains
+from ehss_sym.margins import DesignMargins
+from ehss_sym.overrides import apply_overrides, parse_overrides
+from ehss_sym.scenario import PRESETS, Scenario, load_scenario
+from ehss_sym.simulation import loop_config
+
+from .uncertainty import BUILTIN_SETS, UncertaintySet, draws, load_uncertainty, member
+
+PROG = "robustness"
+DEFAULT_SAMPLES = 1000
+DEFAULT_SET = "practical"
+DEFAULT_SUBSTEPS = 8
+"""RK4 steps per sample when the gains file does not say (the tuner's ``TUNING_SUBSTEPS``)."""
+TARGET_FRACTION_OK = 0.99
+"""What a ``robust`` set must keep (issue: fraction_ok >= 0.99)."""
+CHUNK = 25
+"""Plants per task: fixed, so the split never depends on the number of workers."""
+STATUS_ORDER: tuple[str, ...] = ("ok", "left_domain", "invalid", "diverged")
+SEVERITY = {"diverged": 4, "invalid": 3, "left_domain": 2}
+"""Worst-sample ranking: diverged > invalid > left_domain > margins violated (1) > ok (0), then MAE."""
+
+
+# --------------------------------------------------------------------------- output writer
+def _write_output_set_local(out_dir, files: dict) -> list[str]:
+    """LOCAL STAND-IN for ``ehss_sym.io.write_output_set`` (same signature; swap when it lands).
+
+    Writes every file of ``files`` (path relative to ``out_dir`` -> text or bytes) atomically,
+    creating sub-directories; returns the paths written, in the order given.
+    """
+    paths = []
+    for rel, data in files.items():
+        path = os.path.join(os.fspath(out_dir), rel)
+        os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+        eio.write_atomic(path, data)
+        paths.append(path)
+    return paths
+
+
+write_output_set = getattr(eio, "write_output_set", _write_output_set_local)
+
+
+# --------------------------------------------------------------------------- one run's record
+@dataclass(frozen=True)
+class RunRecord:
+    """One (gain set, plant) run: status, MAE and the margins left."""
+
+    status: str
+    """``ok``, ``left_domain``, ``invalid`` or ``diverged`` (R8)."""
+    mae_mm: float | None
+    """MAE over the valid samples [mm] (None: no valid sample)."""
+    n_valid: int
+    """Samples t_1.. the MAE uses (N for a run that finished; fewer after an invalid/diverged stop)."""
+    i_absmax: float | None
+    """max |i| over the run [A] (None: not reported by this build's batch path)."""
+    stroke_margin_mm: float | None
+    """V0/A1 - max |y| over the valid samples [mm] (None for ``invalid``/``diverged`` runs)."""
+    pressure_margin: float | None
+    """min over P1, P2 and the run of the distance to [Pr, Ps], over Ps - Pr [-] (negative: left
+    the domain; None for ``invalid``/``diverged``)."""
+    ok: bool
+    """Status ``ok`` and every margin of the set held."""
+
+    @property
+    def severity(self) -> int:
+        return SEVERITY.get(self.status, 0 if self.ok else 1)
+
+
+def run_record(status: str, mae_mm, n_valid: int, extremes, i_absmax, params, margins: DesignMargins) -> RunRecord:
+    """The record of one run from its batch metrics (``extremes``: y_max, y_min, P1_max, P1_min,
+    P2_max, P2_min over the valid samples) and the member's parameters."""
+    if status in ("invalid", "diverged"):
+        return RunRecord(status, mae_mm, n_valid, i_absmax, None, None, False)
+    y_max, y_min, p1_max, p1_min, p2_max, p2_min = (float(v) for v in extremes)
+    y_abs = max(abs(y_max), abs(y_min))
+    lo, hi = margins.pressure_bounds(params)
+    span = params.Ps - params.Pr
+    pm = min(p1_min - params.Pr, params.Ps - p1_max, p2_min - params.Pr, params.Ps - p2_max) / span
+    held = (lo <= p1_min and p1_max <= hi and lo <= p2_min and p2_max <= hi
+            and y_abs <= margins.stroke_limit(params)
+            and (margins.current_limit is None or (i_absmax is not None and i_absmax <= margins.current_limit)))
+    return RunRecord(status, mae_mm, n_valid, i_absmax, 1e3 * (params.stroke - y_abs), pm, status == "ok" and held)
+
+
+# --------------------------------------------------------------------------- evaluation
+def batch_reports_current() -> bool:
+    """True if ``ehss_sym.batch.BatchResult`` carries max |i| per run (``i_absmax``)."""
+    return "i_absmax" in getattr(ebatch.BatchResult, "__dataclass_fields__", {})
+
+
+def evaluate_members(controller: str, G: np.ndarray, members: list[Scenario], mode: str,
+                     substeps: int) -> list[list[tuple]]:
+    """Raw results [member][gain set] = (status, mae_mm, n_valid, extremes (6,), i_absmax or None).
+
+    FALLBACK until ``batch_metrics(..., plants=[...])`` (one kernel with the plant parameters as
+    a runtime input) is on this branch: ``batch_metrics`` per member in CasADi's virtual machine
+    (``compiled=False``: a C compile per plant costs ~0.6 s, the VM run ~0.04 s for 5 s), serially
+    (the parallelism is the executor's, over chunks of members).
+    """
+    out = []
+    for sc in members:
+        r = ebatch.batch_metrics(sc, controller, G, mode=mode, substeps=substeps, threads=1, compiled=False)
+        cur = getattr(r, "i_absmax", None)
+        out.append([(r.status[j], r.mae_mm[j], int(r.n_valid[j]), tuple(float(v) for v in r.extremes[j]),
+                     None if cur is None or cur[j] is None else float(cur[j])) for j in range(len(r))])
+    return out
+
+
+def _task(item) -> list[list[tuple]]:
+    """Executor task: one chunk of members for one controller's gain sets."""
+    controller, G, members, mode, substeps = item
+    return evaluate_members(controller, G, members, mode, substeps)
+
+
+# --------------------------------------------------------------------------- inputs
+def load_gain_sets(path: str) -> tuple[dict, list[dict]]:
+    """(the file's ``settings`` dict, its gain sets as [{controller, label, gains}]), validated."""
+    where = f"--gains {path!r}"
+    try:
+        with open(path, encoding="utf-8") as fh:
+            data = json.load(fh)
+    except FileNotFoundError:
+        raise InputError(f"{where}: file not found") from None
+    except OSError as exc:
+        raise InputError(f"{where}: cannot be read: {exc.strerror}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"{where}: not valid JSON: {exc}") from None
+    if not isinstance(data, dict) or not isinstance(data.get("gain_sets"), list) or not data["gain_sets"]:
+        raise InputError(f"{where}: needs a non-empty 'gain_sets' list (as tuning.optimize writes it)")
+    settings = data.get("settings") if isinstance(data.get("settings"), dict) else {}
+    sets, seen = [], set()
+    for k, s in enumerate(data["gain_sets"]):
+        at = f"{where}: gain_sets[{k}]"
+        if not isinstance(s, dict):
+            raise InputError(f"{at} must be an object with controller, label, gains")
+        ctrl, label, gains = s.get("controller"), s.get("label"), s.get("gains")
+        if ctrl not in CONTROLLERS:
+            raise InputError(f"{at}: controller {ctrl!r} is not allowed (allowed: {', '.join(CONTROLLERS)})")
+        if not isinstance(label, str) or not label:
+            raise InputError(f"{at}: label must be a non-empty string, got {label!r}")
+        if not isinstance(gains, dict):
+            raise InputError(f"{at}: gains must be an object name -> value, got {gains!r}")
+        try:
+            g = make_gains(ctrl, gains)
+        except (InputError, TypeError) as exc:
+            raise InputError(f"{at}: {exc}") from None
+        if (ctrl, label) in seen:
+            raise InputError(f"{at}: ({ctrl}, {label}) appears twice")
+        seen.add((ctrl, label))
+        sets.append({"controller": ctrl, "label": label, "gains": gains_dict(g)})
+    return settings, sets
+
+
+def build_parser() -> eio.OneLineArgumentParser:
+    p = eio.OneLineArgumentParser(
+        prog=PROG, usage="python -m tuning.robustness [options]", allow_abbrev=False,
+        description="Seeded Monte Carlo of every gain set of a tuned_gains.json over plants drawn uniformly "
+                    "from an uncertainty set; writes robustness.{json,md}, robustness_runs.csv and "
+                    "figures/robustness.png.",
+        epilog="exit status: 0 done; 2 bad input (one line, nothing written); 1 internal failure; "
+               "130 interrupted (nothing written).")
+    p.add_argument("--gains", default="results/tuned_gains.json", metavar="FILE",
+                   help="tuned_gains.json whose gain_sets are checked (default: results/tuned_gains.json)")
+    p.add_argument("--robust", default=DEFAULT_SET, metavar="NAME|FILE.toml",
+                   help=f"uncertainty set: {', '.join(sorted(BUILTIN_SETS))} or a TOML file (default: {DEFAULT_SET})")
+    p.add_argument("--scenario", default=None, metavar="NAME|FILE.toml",
+                   help=f"nominal scenario: a preset ({', '.join(sorted(PRESETS))}) or a TOML file "
+                        "(default: the gains file's settings.scenario, else paper)")
+    p.add_argument("--set", dest="overrides", default="", metavar="NAME=VALUE[,...]",
+                   help="override plant parameters or scenario fields of the nominal scenario by SPEC name")
+    p.add_argument("--samples", type=_positive_int, default=DEFAULT_SAMPLES, metavar="N",
+                   help=f"plants drawn (default {DEFAULT_SAMPLES})")
+    p.add_argument("--seed", type=_nonnegative_int, default=0, help="seed of the draws (default 0)")
+    p.add_argument("--horizon", type=_positive_float("number of seconds"), default=None, metavar="SECONDS",
+                   help="simulated time [s], a whole number of samples (default: the scenario's)")
+    p.add_argument("--substeps", type=_positive_int, default=None, metavar="N",
+                   help=f"RK4 steps per sample (default: the gains file's, else {DEFAULT_SUBSTEPS})")
+    p.add_argument("--out", default="results", metavar="DIR", help="output directory (default: results/)")
+    p.add_argument("--workers", type=_positive_int, default=None, metavar="N",
+                   help="worker processes (default: all cores); the results do not depend on it")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="Dask scheduler address (tcp://HOST:PORT; default $EHSS_DASK_SCHEDULER, else local)")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    return p
+
+
+def _nonnegative_int(text: str) -> int:
+    import argparse
+
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer (allowed: an integer >= 0)") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} is not allowed (allowed: an integer >= 0)")
+    return value
+
+
+def prepare(args) -> dict:
+    """Every check of the inputs, before any run (bad input: InputError, nothing written)."""
+    settings, sets = load_gain_sets(args.gains)
+    scen_name = args.scenario or settings.get("scenario") or "paper"
+    if not isinstance(scen_name, str):
+        raise InputError(f"--gains {args.gains!r}: settings.scenario must be a name, got {scen_name!r}")
+    try:
+        scenario = load_scenario(scen_name)
+    except InputError as exc:
+        raise InputError(f"{exc} (from {'--scenario' if args.scenario else 'the gains file; use --scenario'})") \
+            from None
+    scenario = apply_overrides(scenario, parse_overrides(args.overrides))
+    if args.horizon is not None:
+        scenario = scenario.with_horizon(args.horizon)
+    uset = load_uncertainty(args.robust, scenario)  # checked physical around this scenario
+    mode = settings.get("mode", "sampled")
+    if mode not in MODES:
+        raise InputError(f"--gains {args.gains!r}: settings.mode {mode!r} is not allowed (allowed: {', '.join(MODES)})")
+    substeps = args.substeps or settings.get("substeps") or DEFAULT_SUBSTEPS
+    if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
+        raise InputError(f"--gains {args.gains!r}: settings.substeps must be an integer >= 1, got {substeps!r}")
+    for ctrl in {s["controller"] for s in sets}:
+        loop_config(scenario, ctrl, mode, "rk", substeps)
+    if uset.margins.current_limit is not None and not batch_reports_current():
+        raise InputError(f"uncertainty set {uset.name!r} has a current limit, but this build's batch path does "
+                         "not report max |i| (drop current_limit or update ehss_sym.batch)")
+    if not os.path.isdir(args.out):
+        raise InputError(f"--out {args.out!r} is not an existing directory")
+    if not os.access(args.out, os.W_OK | os.X_OK):
+        raise InputError(f"--out {args.out!r} is not writable")
+    executor = get_executor(args.workers, args.scheduler)
+    return {"scenario": scenario, "uset": uset, "sets": sets, "mode": mode, "substeps": int(substeps),
+            "executor": executor}
+
+
+# --------------------------------------------------------------------------- the Monte Carlo
+def monte_carlo(scenario: Scenario, uset: UncertaintySet, sets: list[dict], samples: int, seed: int,
+                mode: str = "sampled", substeps: int = DEFAULT_SUBSTEPS, executor=None, log=None):
+    """(values n x k, {(controller, label): [RunRecord per sample]}) for every gain set.
+
+    The plants are ``draws(uset, samples, seed)`` around ``scenario``; each controller's gain sets
+    run together on each chunk of ``CHUNK`` plants.
+    """
+    executor = executor or get_executor(1)
+    values = draws(uset, samples, seed)
+    members = [member(scenario, uset.values(row)) for row in values]
+    records: dict[tuple[str, str], list[RunRecord]] = {}
+    chunks = [members[a:a + CHUNK] for a in range(0, samples, CHUNK)]
+    for ctrl in CONTROLLERS:
+        mine = [s for s in sets if s["controller"] == ctrl]
+        if not mine:
+            continue
+        G = np.array([gains_vector(make_gains(ctrl, s["gains"])) for s in mine], float)
+        done = []
+        block = max(1, 4 * executor.workers)
+        for b in range(0, len(chunks), block):
+            items = [(ctrl, G, c, mode, substeps) for c in chunks[b:b + block]]
+            for part in executor.map(_task, items):
+                done.extend(part)
+            if log is not None:
+                n_done = min(samples, (b + block) * CHUNK)
+                log(f"[{ctrl}] {n_done}/{samples} plants x {len(mine)} gain set{'s' * (len(mine) > 1)}")
+        for j, s in enumerate(mine):
+            records[(ctrl, s["label"])] = [
+                run_record(*row[j], m.params, uset.margins)
+                for row, m in zip(done, members)]
+    return values, records
+
+
+def worst_key(rec: RunRecord, k: int) -> tuple:
+    """Ranking of the worst sample: severity (SEVERITY), then for a stopped run the earliest stop,
+    else the largest MAE; ties: the lowest sample index."""
+    stopped = rec.status in ("invalid", "diverged")
+    return (rec.severity, -rec.n_valid if stopped else (rec.mae_mm or 0.0), -k)
+
+
+def _num(x):
+    return None if x is None or not math.isfinite(x) else float(x)
+
+
+def summarise(s: dict, recs: list[RunRecord], values: np.ndarray, uset: UncertaintySet) -> dict:
+    """The ``robustness.json`` entry of one gain set."""
+    n = len(recs)
+    counts = {st: sum(r.status == st for r in recs) for st in STATUS_ORDER}
+    n_ok = sum(r.ok for r in recs)
+    finished = np.array([r.mae_mm for r in recs if r.status in ("ok", "left_domain") and r.mae_mm is not None])
+    p50, p95 = (np.percentile(finished, [50, 95]) if finished.size else (None, None))
+    worst = max(range(n), key=lambda k: worst_key(recs[k], k))
+    w = recs[worst]
+    kept = [r for r in recs if r.stroke_margin_mm is not None]
+    cur = [r.i_absmax for r in recs if r.i_absmax is not None]
+    return {
+        "controller": s["controller"], "label": s["label"], "gains": s["gains"], "samples": n,
+        "fraction_ok": n_ok / n, "ok": n_ok,
+        "counts": counts,
+        "margins_violated": sum(r.status == "ok" and not r.ok for r in recs),
+        "mae_runs": int(finished.size),
+        "mae_mm_p50": _num(p50), "mae_mm_p95": _num(p95),
+        "mae_mm_max": _num(float(finished.max())) if finished.size else None,
+        "stroke_margin_mm_min": _num(min(r.stroke_margin_mm for r in kept)) if kept else None,
+        "pressure_margin_min": _num(min(r.pressure_margin for r in kept)) if kept else None,
+        "i_absmax_max": _num(max(cur)) if cur else None,
+        "meets_target": n_ok / n >= TARGET_FRACTION_OK,
+        "worst": {"sample": worst, "status": w.status, "ok": w.ok, "mae_mm": _num(w.mae_mm), "n_valid": w.n_valid,
+                  "stroke_margin_mm": _num(w.stroke_margin_mm), "pressure_margin": _num(w.pressure_margin),
+                  "i_absmax": _num(w.i_absmax), "values": uset.values(values[worst])},
+    }
+
+
+def build_report(args, prep, values, records) -> dict:
+    sc, uset = prep["scenario"], prep["uset"]
+    entries = [summarise(s, records[(s["controller"], s["label"])], values, uset) for s in prep["sets"]]
+    return {
+        "settings": {"gains_file": args.gains, "scenario": sc.name, "uncertainty_set": uset.name,
+                     "samples": args.samples, "seed": args.seed, "horizon_s": sc.horizon, "mode": prep["mode"],
+                     "integrator": "rk", "substeps": prep["substeps"], "chunk": CHUNK,
+                     "overrides": parse_overrides(args.overrides)},
+        "uncertainty": uset.as_dict(),
+        "scenario": sc.as_dict(),
+        "target_fraction_ok": TARGET_FRACTION_OK,
+        "ok_means": "status ok (R8) and every margin of the set held on the member",
+        "mae_percentiles_over": "runs that finished the horizon (status ok or left_domain)",
+        "gain_sets": entries,
+        "versions": {"python": platform.python_version(), "casadi": casadi.__version__, "numpy": np.__version__},
+    }
+
+
+# --------------------------------------------------------------------------- text outputs
+def _f(x, fmt=".4g") -> str:
+    return "n/a" if x is None else format(x, fmt)
+
+
+def verdict(e: dict) -> str:
+    """One plain sentence on a gain set's robustness."""
+    head = (f"`{e['controller']} {e['label']}`: {e['ok']} of {e['samples']} plants ok "
+            f"(fraction_ok {e['fraction_ok']:.3f})")
+    c = e["counts"]
+    fails = ", ".join(f"{c[s]} {s}" for s in ("left_domain", "invalid", "diverged") if c[s])
+    if e["margins_violated"]:
+        fails = (fails + ", " if fails else "") + f"{e['margins_violated']} with status ok but a margin violated"
+    if e["meets_target"]:
+        return f"{head}: meets the {TARGET_FRACTION_OK} target" + (f" ({fails})." if fails else ".")
+    return (f"{head}: does NOT meet the {TARGET_FRACTION_OK} target ({fails}); these gains are not usable "
+            "on a plant known only to this set.")
+
+
+def markdown_text(report: dict) -> str:
+    s, u = report["settings"], report["uncertainty"]
+    ranges = ", ".join(f"{k} in [{lo:g}, {hi:g}]" for k, (lo, hi) in u["ranges"].items())
+    m = u["margins"]
+    limit = "none" if m["current_limit_a"] is None else f"{m['current_limit_a']:g} A"
+    lines = [
+        f"# Robustness: Monte Carlo over the uncertainty set `{u['name']}`", "",
+        f"{s['samples']} plants drawn uniformly (seed {s['seed']}) around scenario `{s['scenario']}`: {ranges}; "
+        f"all other fields as the scenario. Margins: pressure {m['pressure_margin']:g} of Ps - Pr, "
+        f"stroke {m['stroke_margin_mm']:g} mm, current limit {limit}. {s['mode']} mode, RK4 with "
+        f"{s['substeps']} steps per sample, T = {s['horizon_s']:g} s. Gains from `{s['gains_file']}`.", "",
+        "A run is ok when its status is `ok` and every margin held. MAE percentiles are over the runs that "
+        "finished the horizon (`ok` or `left_domain`).", "",
+        "| controller | label | fraction ok | ok | left_domain | invalid | diverged | margins violated | "
+        "MAE p50 [mm] | MAE p95 [mm] | MAE max [mm] | min stroke margin [mm] | min pressure margin | max abs(i) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for e in report["gain_sets"]:
+        c = e["counts"]
+        lines.append(f"| {e['controller']} | {e['label']} | {e['fraction_ok']:.3f} | {c['ok']} | {c['left_domain']} | "
+                     f"{c['invalid']} | {c['diverged']} | {e['margins_violated']} | {_f(e['mae_mm_p50'])} | "
+                     f"{_f(e['mae_mm_p95'])} | {_f(e['mae_mm_max'])} | {_f(e['stroke_margin_mm_min'])} | "
+                     f"{_f(e['pressure_margin_min'])} | {_f(e['i_absmax_max'])} |")
+    lines += ["", "## Verdict", ""]
+    lines += [f"- {verdict(e)}" for e in report["gain_sets"]]
+    lines += ["", "## Worst sample per gain set", ""]
+    for e in report["gain_sets"]:
+        w = e["worst"]
+        vals = ", ".join(f"{k}={v:.6g}" for k, v in w["values"].items())
+        lines.append(f"- `{e['controller']} {e['label']}`: sample {w['sample']}, {w['status']}"
+                     f"{'' if w['ok'] else ' (not ok)'}, MAE {_f(w['mae_mm'])} mm; {vals}")
+    return "\n".join(lines) + "\n"
+
+
+def runs_csv_text(report: dict, values: np.ndarray, records: dict) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    fields = list(report["uncertainty"]["ranges"])
+    w.writerow(["controller", "label", "sample", "status", "ok", "mae_mm", "n_valid", "i_absmax_a", "stroke_margin_mm",
+                "pressure_margin"] + fields)
+
+    def r(x):
+        return "" if x is None else repr(float(x))
+
+    for e in report["gain_sets"]:
+        for k, rec in enumerate(records[(e["controller"], e["label"])]):
+            w.writerow([e["controller"], e["label"], k, rec.status, int(rec.ok), r(rec.mae_mm), rec.n_valid, r(rec.i_absmax),
+                        r(rec.stroke_margin_mm), r(rec.pressure_margin)] + [repr(float(v)) for v in values[k]])
+    return buf.getvalue()
+
+
+def figure_png(report: dict, records: dict) -> bytes:
+    """PNG: MAE of every run per gain set (jittered strip over a box of the finished runs). Blue: ok;
+    orange dot: status ok but a margin violated; purple +: left_domain; red x above the strips with a
+    count: invalid/diverged runs (their MAE covers only the samples before the stop)."""
+    from matplotlib.figure import Figure
+
+    sets = report["gain_sets"]
+    fig = Figure(figsize=(max(6.0, 1.6 * len(sets) + 2), 4.8))
+    ax = fig.subplots()
+    jitter = np.random.default_rng(0)  # fixed: the figure is reproducible
+    finished = {(e["controller"], e["label"]): [r for r in records[(e["controller"], e["label"])]
+                                               if r.status in ("ok", "left_domain") and r.mae_mm is not None]
+                for e in sets}
+    top = 1.08 * max([r.mae_mm for rs in finished.values() for r in rs], default=1.0)
+    classes = (("ok", lambda r: r.ok, "tab:blue", ".", 4),
+               ("ok status, margin violated", lambda r: r.status == "ok" and not r.ok, "tab:orange", ".", 4),
+               ("left_domain", lambda r: r.status == "left_domain", "tab:purple", "+", 6))
+    labelled = set()
+
+    def label(name):
+        if name in labelled:
+            return None
+        labelled.add(name)
+        return name
+
+    for x, e in enumerate(sets):
+        fin = finished[(e["controller"], e["label"])]
+        if fin:
+            ax.boxplot([[r.mae_mm for r in fin]], positions=[x], widths=0.5, showfliers=False, manage_ticks=False,
+                       medianprops={"color": "k"})
+        for name, sel, colour, marker, size in classes:
+            ys = [r.mae_mm for r in fin if sel(r)]
+            if ys:
+                ax.plot(x + 0.18 * jitter.uniform(-1, 1, len(ys)), ys, ls="", marker=marker, ms=size, alpha=0.6,
+                        color=colour, label=label(name))
+        n_fail = e["counts"]["invalid"] + e["counts"]["diverged"]
+        if n_fail:
+            ax.plot([x], [top], "rx", ms=9, label=label("invalid/diverged (count)"))
+            ax.annotate(str(n_fail), (x, top), textcoords="offset points", xytext=(6, 4), color="r", fontsize=8)
+    ax.set_xticks(range(len(sets)))
+    ax.set_xticklabels([f"{e['controller']} {e['label']}\nok {e['fraction_ok']:.3f}" for e in sets], fontsize=8)
+    ax.set_xlim(-0.6, len(sets) - 0.4)
+    ax.set_ylabel("MAE [mm]")
+    st = report["settings"]
+    ax.set_title(f"Monte Carlo over '{report['uncertainty']['name']}': {st['samples']} plants, seed {st['seed']}")
+    if labelled:
+        ax.legend(loc="lower left", fontsize=8)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    return buf.getvalue()
+
+
+# --------------------------------------------------------------------------- command
+def main(argv: list[str] | None = None) -> int:
+    args, status = build_parser().parse_or_status(argv)
+    if args is None:
+        return status
+
+    def log(msg: str) -> None:
+        if not args.quiet:
+            print(msg, flush=True)
+
+    def body() -> None:
+        prep = prepare(args)
+        t0 = time.perf_counter()
+        n_sets = len(prep["sets"])
+        log(f"robustness: {args.samples} plants from '{prep['uset'].name}' x {n_sets} gain set"
+            f"{'s' * (n_sets > 1)}, seed {args.seed}, {prep['executor'].workers} worker(s)")
+        values, records = monte_carlo(prep["scenario"], prep["uset"], prep["sets"], args.samples, args.seed,
+                                      prep["mode"], prep["substeps"], prep["executor"], log)
+        report = build_report(args, prep, values, records)
+        files = {"robustness.json": eio.json_text(report), "robustness.md": markdown_text(report),
+                 "robustness_runs.csv": runs_csv_text(report, values, records),
+                 os.path.join("figures", "robustness.png"): figure_png(report, records)}
+        paths = write_output_set(args.out, files)
+        if not args.quiet:
+            for e in report["gain_sets"]:
+                log(verdict(e))
+            log(f"wrote {', '.join(paths)} ({time.perf_counter() - t0:.1f} s)")
+
+    return eio.run_guarded(PROG, body, debug_enabled(), "interrupted, nothing written")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,290 @@
+"""Uncertainty sets: ranges of plant and scenario fields by SPEC name, plus design margins.
+
+No real servo's mass, bulk modulus or leakage is known to 10 %. An uncertainty set says how
+far each uncertain field may be from the scenario's value, and which margins (SPEC section 2
+plus ``ehss_sym.margins``) a design must keep on every member of the set. Robust tuning
+(``tuning.optimize --robust``) and the Monte Carlo check (``python -m tuning.robustness``)
+read the same sets.
+
+A set is a built-in name (``BUILTIN_SETS``: ``practical``) or a TOML file::
+
+    name = "my-servo"            # optional; default: the file's stem
+    [ranges]                     # field = [lo, hi], lo < hi, by SPEC name
+    m = [5.6, 8.4]
+    beta = [1.6e7, 2.4e7]
+    [margins]                    # optional; each key optional (default: 0, 0, no limit)
+    pressure_margin = 0.05       # fraction of Ps - Pr kept from each pressure bound
+    stroke_margin = 5.0          # mm kept from the stroke V0/A1
+    current_limit = 0.2          # A, bound on max |i| (absent: no limit)
+
+Fields: every plant parameter of Table I and every numeric scenario field except the sample
+grid (``fs``, ``horizon``: all members share one grid); all other fields stay as the scenario
+has them. A member is the scenario with the drawn values replaced (``member``, which is
+``ehss_sym.overrides.apply_overrides``); unset initial pressures follow R7 on every member.
+
+Physical members: every validation of a plant or scenario (m > 0, Ct >= 0, Ps > Pr,
+|y0| < V0/A1, ...) is monotone in one field or linear in two (Ps - Pr, V0 - |y0| A1), and the
+stroke margin must stay below V0/A1; such a condition holds on the whole box iff it holds at its
+2^k corners, so ``check_physical`` builds every corner (at most ``MAX_RANGES`` ranges).
+"""
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
+
+from ehss_sym.errors import InputError
+from ehss_sym.margins import DesignMargins
+from ehss_sym.overrides import OVERRIDE_NAMES, apply_overrides
+from ehss_sym.scenario import PRESETS, Scenario
+
+FIXED_GRID_FIELDS: tuple[str, ...] = ("fs", "horizon")
+"""Scenario fields that cannot be uncertain: every member shares one sample grid."""
+UNCERTAIN_FIELDS: tuple[str, ...] = tuple(n for n in OVERRIDE_NAMES if n not in FIXED_GRID_FIELDS)
+"""Fields an uncertainty set may range over (plant parameters, then scenario fields)."""
+MAX_RANGES = 16
+"""At most this many ranges (``check_physical`` builds all 2^k corners)."""
+MARGIN_KEYS: tuple[str, ...] = ("pressure_margin", "stroke_margin", "current_limit")
+"""Keys of a set file's ``[margins]`` table: fraction of Ps - Pr, mm, A."""
+TOP_KEYS: tuple[str, ...] = ("name", "ranges", "margins")
+
+
+@dataclass(frozen=True)
+class UncertaintySet:
+    """Ranges of uncertain fields and the margins every member must keep."""
+
+    name: str
+    """Label of the set (a built-in name or the TOML file's ``name``/stem)."""
+    ranges: tuple[tuple[str, float, float], ...]
+    """(field, lo, hi) per uncertain field, SPEC names, lo < hi, in the units of the field (SI; the
+    plant parameters of Table I, ``fb_amplitude`` in m/s^2, ...). Their order fixes the order of
+    ``corners`` and of the draws of ``sample``."""
+    margins: DesignMargins = field(default_factory=DesignMargins)
+    """Design margins held on every member (pressure fraction, stroke in mm, current limit in A)."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name.strip():
+            raise InputError(f"uncertainty set name must be a non-empty string, got {self.name!r}")
+        if not isinstance(self.margins, DesignMargins):
+            raise InputError(f"uncertainty set {self.name!r}: margins must be a DesignMargins")
+        if not self.ranges:
+            raise InputError(f"uncertainty set {self.name!r} has no ranges (allowed fields: "
+                             f"{', '.join(UNCERTAIN_FIELDS)})")
+        if len(self.ranges) > MAX_RANGES:
+            raise InputError(f"uncertainty set {self.name!r} has {len(self.ranges)} ranges "
+                             f"(allowed: at most {MAX_RANGES})")
+        seen = set()
+        for item in self.ranges:
+            if not isinstance(item, tuple) or len(item) != 3:
+                raise InputError(f"uncertainty set {self.name!r}: a range must be (field, lo, hi), got {item!r}")
+            name, lo, hi = item
+            check_field(name, self.name)
+            if name in seen:
+                raise InputError(f"uncertainty set {self.name!r}: field {name!r} has two ranges")
+            seen.add(name)
+            for v in (lo, hi):
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                    raise InputError(f"uncertainty set {self.name!r}: range of {name!r} must be two finite "
+                                     f"numbers [lo, hi], got [{lo!r}, {hi!r}]")
+            if lo > hi:
+                raise InputError(f"uncertainty set {self.name!r}: range of {name!r} is reversed "
+                                 f"[{lo!r}, {hi!r}] (allowed: lo < hi)")
+            if lo == hi:
+                raise InputError(f"uncertainty set {self.name!r}: range of {name!r} is empty [{lo!r}, {hi!r}] "
+                                 f"(allowed: lo < hi; a fixed value belongs in the scenario, --set {name}=VALUE)")
+
+    @property
+    def fields(self) -> tuple[str, ...]:
+        """Names of the uncertain fields, in range order."""
+        return tuple(r[0] for r in self.ranges)
+
+    @property
+    def lower(self) -> np.ndarray:
+        return np.array([float(r[1]) for r in self.ranges])
+
+    @property
+    def upper(self) -> np.ndarray:
+        return np.array([float(r[2]) for r in self.ranges])
+
+    def values(self, row) -> dict[str, float]:
+        """Field -> value for one row of values in range order (a corner, a draw)."""
+        return {name: float(v) for name, v in zip(self.fields, row)}
+
+    def as_dict(self) -> dict:
+        """Plain dict for JSON output: name, ranges (field -> [lo, hi]) and margins."""
+        return {"name": self.name, "ranges": {n: [float(lo), float(hi)] for n, lo, hi in self.ranges},
+                "margins": self.margins.as_dict()}
+
+    def toml_text(self) -> str:
+        """The set as a TOML file that ``load_uncertainty`` reads back to an equal set."""
+        lines = [f"name = {_toml_string(self.name)}", "", "[ranges]"]
+        lines += [f"{n} = [{float(lo)!r}, {float(hi)!r}]" for n, lo, hi in self.ranges]
+        m = self.margins
+        lines += ["", "[margins]", f"pressure_margin = {float(m.pressure)!r}", f"stroke_margin = {float(m.stroke_mm)!r}"]
+        if m.current_limit is not None:
+            lines.append(f"current_limit = {float(m.current_limit)!r}")
+        return "\n".join(lines) + "\n"
+
+
+def _toml_string(text: str) -> str:
+    return '"' + text.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def check_field(name, set_name: str = "?") -> str:
+    """``name`` if an uncertainty set may range over it, else an InputError naming the allowed ones."""
+    if name in FIXED_GRID_FIELDS:
+        raise InputError(f"uncertainty set {set_name!r}: field {name!r} cannot be uncertain (every member shares "
+                         f"one sample grid; allowed: {', '.join(UNCERTAIN_FIELDS)})")
+    if name not in UNCERTAIN_FIELDS:
+        raise InputError(f"uncertainty set {set_name!r}: unknown field {name!r} (allowed: {', '.join(UNCERTAIN_FIELDS)})")
+    return name
+
+
+BUILTIN_SETS: dict[str, UncertaintySet] = {
+    "practical": UncertaintySet(
+        "practical",
+        (("m", 5.6, 8.4), ("beta", 1.6e7, 2.4e7), ("Ct", 4e-12, 1.6e-11), ("kq", 2.583e-4, 3.157e-4),
+         ("Ps", 1.8e6, 2.2e6), ("fb_amplitude", 0.0, 0.1)),
+        DesignMargins(pressure=0.05, stroke_mm=5.0)),
+}
+"""Built-in sets. ``practical``: m +-20 %, beta +-20 %, Ct x0.5..x2, kq +-10 %, Ps +-10 % of Table I,
+a disturbance 0..10x Eq. 18's; 5 % pressure margin, 5 mm stroke margin, no current limit."""
+
+
+# ------------------------------------------------------------------------------------- members
+def member(scenario: Scenario, values: dict) -> Scenario:
+    """``scenario`` with the fields ``values`` (SPEC name -> number) replaced (validated)."""
+    return apply_overrides(scenario, values, what="uncertainty member")
+
+
+def corners(scenario: Scenario, uset: UncertaintySet) -> list[Scenario]:
+    """All 2^k corner members (k = number of ranges).
+
+    Order: ``itertools.product`` of (lo, hi) over the ranges in their order, so the first range
+    varies slowest: corner j has range r at hi iff bit (k - 1 - r) of j is set (j = 0: all lo,
+    j = 2^k - 1: all hi).
+    """
+    return [member(scenario, uset.values(row)) for row in corner_values(uset)]
+
+
+def corner_values(uset: UncertaintySet) -> list[tuple[float, ...]]:
+    """Values of the corners of ``corners`` in the same order (range order within a row)."""
+    return list(itertools.product(*[(float(lo), float(hi)) for _, lo, hi in uset.ranges]))
+
+
+def center(scenario: Scenario, uset: UncertaintySet) -> Scenario:
+    """The member at the midpoint (lo + hi)/2 of every range."""
+    return member(scenario, uset.values(0.5 * (uset.lower + uset.upper)))
+
+
+def draws(uset: UncertaintySet, n: int, seed: int) -> np.ndarray:
+    """n x k values drawn uniformly from the box (row j: the values of sample j in range order).
+
+    ``numpy.random.default_rng(seed).random((n, k))``, mapped to lo + (hi - lo) u: all draws are
+    made here, in one fixed order (sample by sample, ranges in order), so the same seed gives the
+    same plants whatever evaluates them, and the first n rows of a larger draw equal a draw of n.
+    """
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise InputError(f"number of samples must be an integer >= 1, got {n!r}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise InputError(f"seed must be an integer >= 0, got {seed!r}")
+    u = np.random.default_rng(int(seed)).random((int(n), len(uset.ranges)))
+    lo, hi = uset.lower, uset.upper
+    return lo + (hi - lo) * u
+
+
+def sample(scenario: Scenario, uset: UncertaintySet, n: int, seed: int) -> list[Scenario]:
+    """n members drawn uniformly from the box (``draws``), in draw order."""
+    return [member(scenario, uset.values(row)) for row in draws(uset, n, seed)]
+
+
+def check_physical(scenario: Scenario, uset: UncertaintySet) -> None:
+    """InputError unless every corner of ``uset`` around ``scenario`` is a valid plant and scenario
+    and the stroke margin stays below its stroke (enough for the whole box: module docstring)."""
+    for row in corner_values(uset):
+        values = uset.values(row)
+        shown = ", ".join(f"{k}={v:g}" for k, v in values.items())
+        try:
+            m = member(scenario, values)
+            uset.margins.stroke_limit(m.params)
+        except InputError as exc:
+            msg = str(exc).removeprefix("uncertainty member ").removeprefix(shown + ": ")
+            raise InputError(f"uncertainty set {uset.name!r}: the corner {shown} is not a physical plant of "
+                             f"scenario {scenario.name!r}: {msg}") from None
+
+
+# ------------------------------------------------------------------------------------- loading
+def parse_uncertainty(data: dict, name: str) -> UncertaintySet:
+    """An UncertaintySet from the parsed TOML ``data`` (``name``: the default label)."""
+    where = f"uncertainty set {name!r}"
+    for key in data:
+        if key not in TOP_KEYS:
+            raise InputError(f"{where}: unknown key {key!r} (allowed: {', '.join(TOP_KEYS)})")
+    label = data.get("name", name)
+    if not isinstance(label, str) or not label.strip():
+        raise InputError(f"{where}: 'name' must be a non-empty string, got {label!r}")
+    ranges = data.get("ranges")
+    if not isinstance(ranges, dict):
+        raise InputError(f"{where}: needs a [ranges] table of field = [lo, hi] (allowed fields: "
+                         f"{', '.join(UNCERTAIN_FIELDS)})")
+    items = []
+    for key, value in ranges.items():
+        check_field(key, label)
+        if not isinstance(value, list) or len(value) != 2:
+            raise InputError(f"{where}: range of {key!r} must be [lo, hi] (two numbers), got {value!r}")
+        for v in value:
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise InputError(f"{where}: range of {key!r} must be two numbers [lo, hi], got {value!r}")
+        items.append((key, float(value[0]), float(value[1])))
+    margins = data.get("margins", {})
+    if not isinstance(margins, dict):
+        raise InputError(f"{where}: 'margins' must be a table with keys {', '.join(MARGIN_KEYS)}, got {margins!r}")
+    for key, value in margins.items():
+        if key not in MARGIN_KEYS:
+            raise InputError(f"{where}: unknown margin {key!r} (allowed: {', '.join(MARGIN_KEYS)})")
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise InputError(f"{where}: margin {key!r} must be a number, got {value!r}")
+    try:
+        dm = DesignMargins(pressure=float(margins.get("pressure_margin", 0.0)),
+                           stroke_mm=float(margins.get("stroke_margin", 0.0)),
+                           current_limit=None if "current_limit" not in margins else float(margins["current_limit"]))
+    except InputError as exc:
+        raise InputError(f"{where}: {exc}") from None
+    return UncertaintySet(label, tuple(items), dm)
+
+
+def load_uncertainty(name_or_path: str | Path, scenario: Scenario | None = None) -> UncertaintySet:
+    """A built-in set by name (``BUILTIN_SETS``) or a ``.toml`` file, checked physical around
+    ``scenario`` (default: the ``paper`` preset) with ``check_physical``.
+
+    Every problem (missing or unreadable file, malformed TOML, unknown field or key, a range that is
+    not two numbers, empty or reversed, a corner that is no physical plant, bad margins) raises
+    InputError with one line naming it and the allowed values.
+    """
+    text = str(name_or_path)
+    if text.endswith(".toml"):
+        path = Path(text)
+        if not path.is_file():
+            raise InputError(f"uncertainty set file {text!r} not found")
+        try:
+            data = tomllib.loads(path.read_text(encoding="utf-8"))
+        except OSError as exc:
+            raise InputError(f"uncertainty set file {text!r} cannot be read: {exc.strerror}") from None
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+            raise InputError(f"uncertainty set file {text!r} is not valid TOML: {exc}") from None
+        uset = parse_uncertainty(data, path.stem)
+    elif text in BUILTIN_SETS:
+        uset = BUILTIN_SETS[text]
+    else:
+        raise InputError(f"unknown uncertainty set {text!r} (allowed: {', '.join(sorted(BUILTIN_SETS))} "
+                         "or a .toml file)")
+    check_physical(PRESETS["paper"] if scenario is None else scenario, uset)
+    return uset
