@@ -19,7 +19,8 @@ A set is a built-in name (``BUILTIN_SETS``: ``practical``) or a TOML file::
 
 Fields: every plant parameter of Table I and every numeric scenario field except the sample
 grid (``fs``, ``horizon``: all members share one grid); all other fields stay as the scenario
-has them. A member is the scenario with the drawn values replaced (``member``, which is
+has them (``g``, ``D1``, ``D2``, ``Cd``, ``w`` and ``rho`` are accepted but do not enter the plant, R4 and
+R6). A member is the scenario with the drawn values replaced (``member``, which is
 ``ehss_sym.overrides.apply_overrides``); unset initial pressures follow R7 on every member.
 
 Physical members: every validation of a plant or scenario (m > 0, Ct >= 0, Ps > Pr,

@@ -1,0 +1,227 @@
+"""``python -m tuning.robustness``: reproducibility, counts against direct simulations, bad input.
+
+The truth for the counts is ``ehss_sym.simulation.simulate`` (rk, the same substeps) on plants
+re-drawn here with numpy's generator; status, MAE and the margins are judged from the simulated
+arrays in this file, not by the package's own bookkeeping.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import os
+
+import numpy as np
+import pytest
+
+from ehss_sym.simulation import simulate
+from tuning import robustness
+
+HORIZON = 0.3
+SUBSTEPS = 8
+SEED = 3
+N = 6
+# A set whose margins split the runs: with these gains at T = 0.3 s, `pd b` keeps a pressure margin of
+# 0.046..0.069 and a stroke margin of 149..161 mm (measured), so 0.05 and 150 mm cut through both.
+SET_TOML = """name = "split"
+[ranges]
+m = [6.0, 8.0]
+Ps = [1.9e6, 2.1e6]
+fb_amplitude = [0.0, 0.1]
+[margins]
+pressure_margin = 0.05
+stroke_margin = 150.0
+"""
+RANGES = {"m": (6.0, 8.0), "Ps": (1.9e6, 2.1e6), "fb_amplitude": (0.0, 0.1)}
+PRESSURE_MARGIN, STROKE_MARGIN_MM = 0.05, 150.0
+GAIN_SETS = [
+    {"controller": "pd", "label": "a", "gains": {"Kp": 10.0, "Kd": 0.5}},        # every margin held
+    {"controller": "pd", "label": "b", "gains": {"Kp": 20.0, "Kd": 2.0}},        # split by the margins
+    {"controller": "pd", "label": "tuned", "gains": {"Kp": 47.72335405343945, "Kd": 14.721888087817316}},
+    {"controller": "adrc", "label": "paper", "gains": {"b0": 1.0, "k1": 1e6, "k2": 2000.0, "beta1": 300.0,
+                                                      "beta2": 3e4, "beta3": 1e6, "Kp": 2500.0, "Kd": 100.0}},
+]
+
+
+@pytest.fixture()
+def inputs(tmp_path):
+    gains = tmp_path / "gains.json"
+    gains.write_text(json.dumps({"settings": {"scenario": "paper", "mode": "sampled", "substeps": SUBSTEPS},
+                                 "gain_sets": GAIN_SETS}))
+    uset = tmp_path / "split.toml"
+    uset.write_text(SET_TOML)
+    return str(gains), str(uset)
+
+
+def run(out, gains, uset, *extra):
+    os.makedirs(out, exist_ok=True)
+    argv = ["--gains", gains, "--robust", uset, "--samples", str(N), "--seed", str(SEED), "--horizon",
+            str(HORIZON), "--out", str(out), "--quiet", *map(str, extra)]
+    return robustness.main(argv)
+
+
+def truth(controller, gains):
+    """(status, MAE, ok) per drawn plant from direct simulate runs, margins judged from the arrays."""
+    lo = np.array([v[0] for v in RANGES.values()])
+    hi = np.array([v[1] for v in RANGES.values()])
+    rows = lo + (hi - lo) * np.random.default_rng(SEED).random((N, len(RANGES)))
+    out = []
+    for m, Ps, fb in rows:
+        from ehss_sym.scenario import preset, with_overrides
+
+        sc = with_overrides(preset("paper"), {"m": m, "Ps": Ps, "fb_amplitude": fb})
+        r = simulate(sc, controller, gains, integrator="rk", substeps=SUBSTEPS, horizon=HORIZON)
+        Pr = 0.5e5
+        span = Ps - Pr
+        p_lo, p_hi = Pr + PRESSURE_MARGIN * span, Ps - PRESSURE_MARGIN * span
+        stroke = 1.15e-4 / 1.77e-4                       # V0/A1, Table I
+        held = (r.P1.min() >= p_lo and r.P1.max() <= p_hi and r.P2.min() >= p_lo and r.P2.max() <= p_hi
+                and np.abs(r.y).max() <= stroke - 1e-3 * STROKE_MARGIN_MM)
+        out.append((r.status, r.metrics.mae_mm, bool(r.status == "ok" and held)))
+    return out
+
+
+def test_counts_match_direct_simulations(tmp_path, inputs):
+    gains, uset = inputs
+    assert run(tmp_path / "out", gains, uset, "--workers", 1) == 0
+    report = json.loads((tmp_path / "out" / "robustness.json").read_text())
+    with open(tmp_path / "out" / "robustness_runs.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    seen_ok = set()
+    for s, e in zip(GAIN_SETS, report["gain_sets"]):
+        assert (e["controller"], e["label"], e["samples"]) == (s["controller"], s["label"], N)
+        want = truth(s["controller"], s["gains"])
+        mine = [r for r in rows if (r["controller"], r["label"]) == (s["controller"], s["label"])]
+        assert [r["status"] for r in mine] == [w[0] for w in want]
+        assert [r["ok"] == "1" for r in mine] == [w[2] for w in want], s["label"]
+        for r, w in zip(mine, want):
+            # same RK4 discretisation: the batch kernel and simulate agree to rounding
+            assert float(r["mae_mm"]) == pytest.approx(w[1], rel=1e-9)
+        assert e["ok"] == sum(w[2] for w in want)
+        assert e["fraction_ok"] == sum(w[2] for w in want) / N
+        for st in ("ok", "left_domain", "invalid", "diverged"):
+            assert e["counts"][st] == sum(w[0] == st for w in want)
+        finished = [w[1] for w in want if w[0] in ("ok", "left_domain")]
+        if finished:
+            assert e["mae_mm_max"] == pytest.approx(max(finished), rel=1e-9)
+            assert e["mae_mm_p50"] == pytest.approx(float(np.median(finished)), rel=1e-9)
+        seen_ok.add(e["fraction_ok"])
+    # the test can fail: the sets span all-ok, split, none-ok; the split one is strictly inside (0, 1)
+    by_label = {e["label"]: e for e in report["gain_sets"]}
+    assert by_label["a"]["fraction_ok"] == 1.0
+    assert 0.0 < by_label["b"]["fraction_ok"] < 1.0
+    assert by_label["tuned"]["fraction_ok"] == 0.0 and by_label["paper"]["counts"]["invalid"] == N
+    assert by_label["b"]["margins_violated"] > 0
+
+
+def test_worst_sample_is_the_largest_mae_or_a_failure(tmp_path, inputs):
+    gains, uset = inputs
+    assert run(tmp_path / "out", gains, uset, "--workers", 1) == 0
+    report = json.loads((tmp_path / "out" / "robustness.json").read_text())
+    lo = np.array([v[0] for v in RANGES.values()])
+    hi = np.array([v[1] for v in RANGES.values()])
+    rows = lo + (hi - lo) * np.random.default_rng(SEED).random((N, len(RANGES)))
+    a = report["gain_sets"][0]                          # all ok: the largest MAE
+    maes = [w[1] for w in truth("pd", GAIN_SETS[0]["gains"])]
+    assert a["worst"]["sample"] == int(np.argmax(maes))
+    assert a["worst"]["values"] == dict(zip(RANGES, rows[a["worst"]["sample"]]))
+    assert report["gain_sets"][3]["worst"]["status"] == "invalid"
+
+
+def test_same_seed_same_bytes_any_workers(tmp_path, inputs):
+    gains, uset = inputs
+    extra = ("--samples", 2 * robustness.CHUNK + 3, "--horizon", 0.1)   # several chunks
+    out1, out2, out3 = tmp_path / "w1", tmp_path / "w2", tmp_path / "s4"
+    os.makedirs(out1), os.makedirs(out2), os.makedirs(out3)
+    base = ["--gains", gains, "--robust", uset, "--seed", "5", "--quiet"]
+    assert robustness.main(base + ["--out", str(out1), "--workers", "1"] + list(map(str, extra))) == 0
+    assert robustness.main(base + ["--out", str(out2), "--workers", "2"] + list(map(str, extra))) == 0
+    for name in ("robustness.json", "robustness.md", "robustness_runs.csv"):
+        assert (out1 / name).read_bytes() == (out2 / name).read_bytes(), name
+    assert (out1 / "figures" / "robustness.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    other = ["--gains", gains, "--robust", uset, "--seed", "4", "--quiet", "--out", str(out3), "--workers", "1"]
+    assert robustness.main(other + list(map(str, extra))) == 0
+    assert (out3 / "robustness.json").read_bytes() != (out1 / "robustness.json").read_bytes()
+
+
+def test_default_set_is_practical(tmp_path, inputs):
+    gains, _ = inputs
+    out = tmp_path / "out"
+    os.makedirs(out)
+    assert robustness.main(["--gains", gains, "--samples", "2", "--horizon", "0.05", "--out", str(out), "--quiet",
+                            "--workers", "1"]) == 0
+    report = json.loads((out / "robustness.json").read_text())
+    assert report["uncertainty"]["name"] == "practical"
+    assert report["uncertainty"]["margins"]["stroke_margin_mm"] == 5.0
+    md = (out / "robustness.md").read_text()
+    assert "practical" in md and "| pd | a |" in md
+
+
+BAD_SETS = {
+    "unknown_field": ("[ranges]\nmass = [6, 8]\n", ["'mass'", "allowed"]),
+    "reversed": ("[ranges]\nm = [8, 6]\n", ["'m'", "reversed"]),
+    "empty": ("[ranges]\nm = [7, 7]\n", ["'m'", "empty"]),
+    "nonphysical": ("[ranges]\nPs = [1e4, 2e6]\n", ["'Ps'", "Pr"]),
+    "malformed": ("[ranges\n", ["not valid TOML"]),
+    "pressure_margin": ("[ranges]\nm = [6, 8]\n[margins]\npressure_margin = 0.5\n", ["pressure margin"]),
+    "stroke_margin": ("[ranges]\nm = [6, 8]\n[margins]\nstroke_margin = -5\n", ["stroke margin"]),
+    "current_limit": ("[ranges]\nm = [6, 8]\n[margins]\ncurrent_limit = -1\n", ["current limit"]),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_SETS))
+def test_bad_uncertainty_files_exit_2_nothing_written(tmp_path, capsys, inputs, case):
+    gains, _ = inputs
+    text, fragments = BAD_SETS[case]
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text)
+    out = tmp_path / "out"
+    os.makedirs(out)
+    code = robustness.main(["--gains", gains, "--robust", str(bad), "--samples", "2", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err.count("\n") == 1 and err.startswith("robustness: error: "), err
+    for f in fragments:
+        assert f in err, err
+    assert os.listdir(out) == []
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["--robust", "nope"], "allowed: practical"),
+    (["--robust", "missing.toml"], "not found"),
+    (["--set", "mass=3"], "'mass'"),
+    (["--set", "m=nan"], "finite"),
+    (["--set", "Ps=1e4"], "'Ps'"),
+    (["--samples", "0"], "--samples"),
+    (["--seed", "-1"], "--seed"),
+    (["--horizon", "0.0015"], "whole number"),
+    (["--scenario", "nope"], "'nope'"),
+    (["--workers", "0"], "--workers"),
+])
+def test_bad_options_exit_2_nothing_written(tmp_path, capsys, inputs, argv, fragment):
+    gains, _ = inputs
+    out = tmp_path / "out"
+    os.makedirs(out)
+    code = robustness.main(["--gains", gains, "--out", str(out), "--samples", "2"] + argv)
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and fragment in err, err
+    assert os.listdir(out) == []
+
+
+@pytest.mark.parametrize("content, fragment", [
+    (None, "not found"),
+    ("{not json", "not valid JSON"),
+    ('{"gain_sets": []}', "gain_sets"),
+    ('{"gain_sets": [{"controller": "pid", "label": "x", "gains": {}}]}', "'pid'"),
+    ('{"gain_sets": [{"controller": "pd", "label": "x", "gains": {"Kq": 1}}]}', "'Kq'"),
+    ('{"gain_sets": [{"controller": "pd", "label": "x", "gains": {"Kp": -1}}]}', "'Kp'"),
+])
+def test_bad_gains_file_exit_2(tmp_path, capsys, content, fragment):
+    path = tmp_path / "g.json"
+    if content is not None:
+        path.write_text(content)
+    out = tmp_path / "out"
+    os.makedirs(out)
+    code = robustness.main(["--gains", str(path), "--out", str(out), "--samples", "2"])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and fragment in err, err
+    assert os.listdir(out) == []
