@@ -65,6 +65,8 @@ TARGET_FRACTION_OK = 0.99
 """What a ``robust`` set must keep (issue: fraction_ok >= 0.99)."""
 CHUNK = 25
 """Plants per task: fixed, so the split never depends on the number of workers."""
+OUTPUT_FILES: tuple[str, ...] = ("robustness.json", "robustness.md", "robustness_runs.csv", "figures/robustness.png")
+"""Written together into ``--out`` (paths relative to it)."""
 STATUS_ORDER: tuple[str, ...] = ("ok", "left_domain", "invalid", "diverged")
 SEVERITY = {"diverged": 4, "invalid": 3, "left_domain": 2}
 """Worst-sample ranking: diverged > invalid > left_domain > margins violated (1) > ok (0), then MAE."""
@@ -275,6 +277,8 @@ def prepare(args) -> dict:
         raise InputError(f"--out {args.out!r} is not an existing directory")
     if not os.access(args.out, os.W_OK | os.X_OK):
         raise InputError(f"--out {args.out!r} is not writable")
+    if hasattr(eio, "check_output_set"):  # the shared writer's own checks, before the long run
+        eio.check_output_set(args.out, {name: b"" for name in OUTPUT_FILES})
     executor = get_executor(args.workers, args.scheduler)
     return {"scenario": scenario, "uset": uset, "sets": sets, "mode": mode, "substeps": int(substeps),
             "executor": executor}
@@ -380,7 +384,7 @@ def _f(x, fmt=".4g") -> str:
 def verdict(e: dict) -> str:
     """One plain sentence on a gain set's robustness."""
     head = (f"`{e['controller']} {e['label']}`: {e['ok']} of {e['samples']} plants ok "
-            f"(fraction_ok {e['fraction_ok']:.3f})")
+            f"(fraction_ok {e['fraction_ok']:.3f}, MAE p95 {_f(e['mae_mm_p95'])} mm)")
     c = e["counts"]
     fails = ", ".join(f"{c[s]} {s}" for s in ("left_domain", "invalid", "diverged") if c[s])
     if e["margins_violated"]:
@@ -514,9 +518,9 @@ def main(argv: list[str] | None = None) -> int:
         values, records = monte_carlo(prep["scenario"], prep["uset"], prep["sets"], args.samples, args.seed,
                                       prep["mode"], prep["substeps"], prep["executor"], log)
         report = build_report(args, prep, values, records)
-        files = {"robustness.json": eio.json_text(report), "robustness.md": markdown_text(report),
-                 "robustness_runs.csv": runs_csv_text(report, values, records),
-                 os.path.join("figures", "robustness.png"): figure_png(report, records)}
+        texts = (eio.json_text(report), markdown_text(report), runs_csv_text(report, values, records),
+                 figure_png(report, records))
+        files = dict(zip(OUTPUT_FILES, texts))
         paths = write_output_set(args.out, files)
         if not args.quiet:
             for e in report["gain_sets"]:
