@@ -15,14 +15,20 @@ the tuning objective, with its forward sensitivities, into one SX Function ``fol
 
 Kernels (``kind``):
 
-- ``objective``: Z = (X, sum_k sqrt(e_k^2 + eps^2), max y, min y, max P1, min P1, max P2, min P2)
-  over the samples t_1..t_N, plus dZ/dg for the gains ``sens`` (forward sensitivities carried
-  through the fold: S_{k+1} = dF/dZ S_k + dF/dg, one forward AD sweep per gain direction inside
-  the SX step). Outputs ``J`` [mm], ``c`` (the six normalised domain constraints of
-  ``tuning.objective``), ``dJ`` = dJ/dg[sens], ``dc`` = dc/dg[sens].
+- ``objective``: Z = (X, sum_k sqrt(e_k^2 + eps^2), max y, min y, max P1, min P1, max P2, min P2,
+  KS states m[8], S[8]) over the samples t_1..t_N, plus dZ/dg for the gains ``sens`` (forward
+  sensitivities carried through the fold: S_{k+1} = dF/dZ S_k + dF/dg, one forward AD sweep per
+  gain direction inside the SX step). Outputs ``J`` [mm], ``c`` (the six normalised domain
+  constraints of ``tuning.objective``), ``ks`` and ``qmax`` (the Kreisselmeier-Steinhauser
+  aggregate and the hard maximum of each of the 8 path quantities of ``KS_NAMES``, streamed as
+  log-sum-exp with a running max so nothing overflows), ``dJ``, ``dc``, ``dks`` = d/dg[sens].
 - ``metrics``: Z = (X, sum sqrt(e^2 + eps^2), sum |e|, valid samples, alive, stop reason,
-  extremes of y, P1, P2 over the valid samples). Output ``stats`` (see ``METRIC_NAMES``): what
-  ``ehss_sym.batch`` needs to give MAE and status as ``simulate`` does (R8), with no trajectory.
+  extremes of y, P1, P2 over the valid samples, max |i|). Output ``stats`` (see ``METRIC_NAMES``):
+  what ``ehss_sym.batch`` needs to give MAE and status as ``simulate`` does (R8), with no trajectory.
+
+With ``KernelSpec.param_input`` the kernel takes the parameter vector p (``plant.P_NAMES``) as a
+second input ``p`` instead of folding the scenario's numbers in: one kernel per structure
+(``KernelSpec.structure``) serves every plant of an uncertainty set or a Monte Carlo sweep.
 """
 from __future__ import annotations
 
@@ -33,7 +39,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 from pathlib import Path
 
@@ -41,10 +47,10 @@ import casadi as ca
 import numpy as np
 
 from .closedloop import LoopConfig, loop_sample, sample_times
-from .controllers import controller_step
+from .controllers import controller_step, initial_controller_state
 from .errors import InputError
 from .integrators import make_step
-from .plant import parameter_vector, plant_ode, reference
+from .plant import P_NAMES, parameter_vector, plant_ode, reference, unpack
 from .scenario import Scenario
 
 CACHE_ENV = "EHSS_CACHE_DIR"
@@ -58,10 +64,17 @@ EPS_M = 1e-4
 """Smoothing of |e| in the tuning surrogate [m] (the value of ``tuning.objective.EPS_M``)."""
 KINDS: tuple[str, ...] = ("objective", "metrics")
 METRIC_NAMES: tuple[str, ...] = ("J_mm", "abs_err_sum_m", "n_valid", "stop_reason", "y_max", "y_min",
-                                 "P1_max", "P1_min", "P2_max", "P2_min")
+                                 "P1_max", "P1_min", "P2_max", "P2_min", "i_absmax")
 """Rows of the ``metrics`` kernel's output: smooth surrogate over all N samples [mm]; sum of |e| over
 the valid samples [m]; their number; 0 finished, 1 chamber volume reached zero (|y| >= stroke),
-2 non-finite state; extremes over the valid samples including t_0 [m, Pa]."""
+2 non-finite state; extremes over the valid samples including t_0 [m, Pa]; max |i_k| over the
+currents applied while the run was valid (i_0 .. i_{stop-1}, as ``simulate``'s ``max_abs_current``) [A]."""
+KS_NAMES: tuple[str, ...] = ("y/s", "-y/s", "(P1-Pr)/span", "-(P1-Pr)/span", "(P2-Pr)/span", "-(P2-Pr)/span",
+                             "i", "-i")
+"""The 8 path quantities q of the ``objective`` kernel's ``ks``/``qmax`` outputs, s = V0/A1 [m],
+span = Ps - Pr [Pa]; y, P1, P2 at t_1..t_N, i the currents i_0..i_{N-1} (i_k held over one sample)."""
+KS_RHO = 200.0
+"""Default KS sharpness: KS - max q <= log(5000)/200 = 0.043 on a 5 s run at 1 kHz."""
 SENS_METHODS: tuple[str, ...] = ("auto", "forward", "plant_jacobian")
 CONSTRAINT_NAMES: tuple[str, ...] = ("y_max", "y_min", "P1_max", "P1_min", "P2_max", "P2_min")
 
@@ -157,7 +170,7 @@ def build_shared(name: str, source: str, compiler: str | None = None) -> Path:
 # ------------------------------------------------------------------------------------------ kernels
 @dataclass(frozen=True)
 class KernelSpec:
-    """What fixes a kernel: scenario, loop structure, kind and the gains differentiated."""
+    """What fixes a kernel: scenario, loop structure, kind, the gains differentiated, the inputs."""
 
     scenario: Scenario
     cfg: LoopConfig
@@ -171,6 +184,15 @@ class KernelSpec:
     S_x+ = Jx S_x + Ji S_i, so the cost of the plant part does not grow with the number of gains;
     ``auto``: ``plant_jacobian`` for more than 3 gains in sampled mode (measured: PD 2 gains
     forward 2.7x the forward run, plant_jacobian 3.4x; ADRC 7 gains 7.7x against 4.3x)."""
+    param_input: bool = False
+    """False: the scenario's numbers are folded into the kernel (input ``g`` only). True: the
+    parameter vector p (ordered as ``ehss_sym.plant.P_NAMES``) is a second input ``p``, so one
+    compiled kernel serves every plant of the same structure (``structure``). The reference stays
+    baked in (it is part of the key): p's ``yd_amp``/``yd_freq`` entries are replaced by the
+    scenario's. The initial pressures of rule R7 are computed from p."""
+    ks_rho: float = KS_RHO
+    """Sharpness rho of the Kreisselmeier-Steinhauser aggregates of the ``objective`` kind [-]:
+    KS(q) = (1/rho) log sum_k exp(rho q_k) lies in [max q, max q + log(N)/rho]."""
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -183,6 +205,9 @@ class KernelSpec:
             raise InputError(f"sens_method must be one of {', '.join(SENS_METHODS)}, got {self.sens_method!r}")
         if self.resolved_method == "plant_jacobian" and self.cfg.mode != "sampled":
             raise InputError("sens_method 'plant_jacobian' needs the sampled mode")
+        rho = self.ks_rho
+        if isinstance(rho, bool) or not isinstance(rho, (int, float)) or not math.isfinite(rho) or rho <= 0:
+            raise InputError(f"ks_rho must be a finite number > 0, got {rho!r}")
 
     @property
     def resolved_method(self) -> str:
@@ -195,7 +220,27 @@ class KernelSpec:
         c = self.cfg
         s = "".join(str(k) for k in self.sens)
         m = {"forward": "f", "plant_jacobian": "j"}[self.resolved_method]
-        return f"ehss_{self.kind}_{c.controller}_{c.mode[0]}{c.substeps}_{c.n_samples}" + (f"_d{s}{m}" if s else "")
+        return (f"ehss_{self.kind}_{c.controller}_{c.mode[0]}{c.substeps}_{c.n_samples}" + (f"_d{s}{m}" if s else "")
+                + ("_p" if self.param_input else ""))
+
+    def structure(self) -> "KernelSpec":
+        """The key of a ``param_input`` kernel: the scenario with every entry of p at a fixed value
+        (plant parameters, reduced_b0, disturbance), so members of one structure share the kernel.
+        Structure = horizon, fs, reference, plant kind, initial state, controller, mode, substeps."""
+        if not self.param_input:
+            return self
+        return replace(self, scenario=structural_scenario(self.scenario))
+
+
+def structural_scenario(sc: Scenario) -> Scenario:
+    """``sc`` with the entries of p that a ``param_input`` kernel takes at run time set to defaults."""
+    base = Scenario()
+    try:
+        return replace(sc, name="structure", params=base.params, reduced_b0=base.reduced_b0,
+                       fb_amplitude=base.fb_amplitude, fb_frequency=base.fb_frequency)
+    except InputError:  # |y0| beyond the default stroke: keep this plant's parameters (no sharing)
+        return replace(sc, name="structure", reduced_b0=base.reduced_b0, fb_amplitude=base.fb_amplitude,
+                       fb_frequency=base.fb_frequency)
 
 
 def _extreme_update(ext, values):
@@ -207,12 +252,60 @@ def _extreme_update(ext, values):
     return ca.vertcat(*out)
 
 
-def _plant_jacobian_sensitivity(cfg: LoopConfig, p, Z, S, E, g, tk, ydn, nx: int):
-    """S_next of the objective step by the chain rule through the sample's two parts (R9):
-    controller (c, y, yd, g) -> (c_next, i), then the RK4 plant step (x, i) -> x_next.
+def _limits(spec: KernelSpec, p):
+    """(stroke V0/A1, Ps, Pr): the scenario's floats, or expressions of the input p (``param_input``)."""
+    if spec.param_input:
+        q = unpack(p)
+        return q["V0"] / q["A1"], q["Ps"], q["Pr"]
+    par = spec.scenario.params
+    return par.stroke, par.Ps, par.Pr
 
-    The wiring is that of ``closedloop.loop_sample`` (sampled mode); ``kernel_functions``
-    checks numerically that the composition gives loop_sample's X_next.
+
+def ks_quantities(y, P1, P2, i, s, Ps, Pr):
+    """The 8 normalised path quantities of the KS aggregates (``KS_NAMES``)."""
+    span = Ps - Pr
+    return [y / s, -y / s, (P1 - Pr) / span, -(P1 - Pr) / span, (P2 - Pr) / span, -(P2 - Pr) / span, i, -i]
+
+
+def _ks_update(m, S, q, rho):
+    """Streaming log-sum-exp: m+ = max(m, q), S+ = S exp(rho (m - m+)) + exp(rho (q - m+)).
+
+    Both exponents are <= 0 (no overflow); with m = -inf, S = 0 at the start no infinity enters an
+    arithmetic operation. KS = m + log(S)/rho (smooth in the q_k whatever branch fmax takes)."""
+    m_next = ca.fmax(m, q)
+    return m_next, S * ca.exp(rho * (m - m_next)) + ca.exp(rho * (q - m_next))
+
+
+def _objective_acc_step(spec: KernelSpec, n_acc: int) -> ca.Function:
+    """``objective_acc(acc, xn, i, yd_next, p) -> acc_next``: surrogate sum, extremes, KS states.
+
+    acc = (sum sqrt(e^2 + eps^2), y max/min, P1 max/min, P2 max/min, m[8], S[8]); xn the plant
+    state at t_{k+1}, i the current i_k held over [t_k, t_{k+1}), e = yd(t_{k+1}) - y(t_{k+1})."""
+    acc, xn, i = ca.SX.sym("acc", n_acc), ca.SX.sym("xn", 4), ca.SX.sym("i")
+    ydn, p = ca.SX.sym("yd_next"), ca.SX.sym("p", len(P_NAMES))
+    e = ydn - xn[0]
+    parts = [acc[0] + ca.sqrt(e**2 + EPS_M**2), _extreme_update(acc[1:7], [xn[0], xn[2], xn[3]])]
+    s, Ps, Pr = _limits(spec, p)
+    q = ks_quantities(xn[0], xn[2], xn[3], i, s, Ps, Pr)
+    ms, Ss = [], []
+    for j in range(len(KS_NAMES)):
+        mj, Sj = _ks_update(acc[7 + j], acc[7 + len(KS_NAMES) + j], q[j], spec.ks_rho)
+        ms.append(mj)
+        Ss.append(Sj)
+    parts += [ca.vertcat(*ms), ca.vertcat(*Ss)]
+    f = ca.Function("objective_acc", [acc, xn, i, ydn, p], [ca.vertcat(*parts)],
+                    ["acc", "xn", "i", "yd_next", "p"], ["acc_next"])
+    assert not f.has_free()
+    return f
+
+
+def _plant_jacobian_sensitivity(cfg: LoopConfig, p, Z, S, E, g, tk, ydn, nx: int, acc_step: ca.Function):
+    """S_next of the objective step by the chain rule through the sample's two parts (R9):
+    controller (c, y, yd, g) -> (c_next, i), then the RK4 plant step (x, i) -> x_next, then the
+    accumulators (acc, x_next, i) -> acc_next.
+
+    The wiring is that of ``closedloop.loop_sample`` (sampled mode); the tests check it against
+    the ``forward`` method.
     """
     ctrl = controller_step(cfg.controller)
     plant = make_step(plant_ode(cfg.plant), "rk", cfg.Ts, cfg.substeps, name="plant_step")
@@ -222,41 +315,68 @@ def _plant_jacobian_sensitivity(cfg: LoopConfig, p, Z, S, E, g, tk, ydn, nx: int
     c_next, i = ctrl(c, x[0], yd, g, cfg.Ts)
     dctrl = ca.jtimes(ca.vertcat(c_next, i), ca.vertcat(c, x[0], g), ca.vertcat(Sc, Sx[0, :], E))
     Sc_next, Si = dctrl[:nx - 4, :], dctrl[nx - 4:, :]
-    xs, us = ca.SX.sym("x", 4), ca.SX.sym("u")
-    xn_s = plant(xs, us, tk, p)
-    jac = ca.Function("plant_step_jac", [xs, us, tk], [xn_s, ca.jacobian(xn_s, ca.vertcat(xs, us))])
-    xn, Jxu = jac(x, i, tk)
+    xs, us, ts, ps = ca.SX.sym("x", 4), ca.SX.sym("u"), ca.SX.sym("t"), ca.SX.sym("p", len(P_NAMES))
+    # numeric p (no param_input) is folded in before differentiating, as it always was
+    xn_s = plant(xs, us, ts, p if isinstance(p, ca.DM) else ps)
+    jac = ca.Function("plant_step_jac", [xs, us, ts, ps], [xn_s, ca.jacobian(xn_s, ca.vertcat(xs, us))])
+    xn, Jxu = jac(x, i, tk, p)
     Sx_next = ca.mtimes(Jxu, ca.vertcat(Sx, Si))
-    an, xn_sym, yd_s = ca.SX.sym("acc", acc.numel()), ca.SX.sym("xn", 4), ca.SX.sym("yd_next")
-    e = yd_s - xn_sym[0]
-    acc_next = ca.vertcat(an[0] + ca.sqrt(e**2 + EPS_M**2),
-                          _extreme_update(an[1:], [xn_sym[0], xn_sym[2], xn_sym[3]]))
-    Sa_s, Sxn_s = ca.SX.sym("Sa", an.numel(), S.size2()), ca.SX.sym("Sxn", 4, S.size2())
-    dacc = ca.Function("acc_sens", [an, xn_sym, yd_s, Sa_s, Sxn_s],
-                       [ca.jtimes(acc_next, ca.vertcat(an, xn_sym), ca.vertcat(Sa_s, Sxn_s))])
-    Sacc_next = dacc(acc, xn, ydn, Sacc, Sx_next)
+    an, xn_sym, i_s = ca.SX.sym("acc", acc.numel()), ca.SX.sym("xn", 4), ca.SX.sym("i")
+    yd_s = ca.SX.sym("yd_next")
+    acc_next = acc_step(an, xn_sym, i_s, yd_s, ps)
+    Sa_s, Sxn_s, Si_s = (ca.SX.sym("Sa", an.numel(), S.size2()), ca.SX.sym("Sxn", 4, S.size2()),
+                         ca.SX.sym("Si", 1, S.size2()))
+    # surrogate and extremes (no i) apart from the KS states, as before the KS states existed
+    d_base = ca.jtimes(acc_next[:7], ca.vertcat(an[:7], xn_sym), ca.vertcat(Sa_s[:7, :], Sxn_s))
+    d_ks = ca.jtimes(acc_next[7:], ca.vertcat(an[7:], xn_sym, i_s), ca.vertcat(Sa_s[7:, :], Sxn_s, Si_s))
+    dacc = ca.Function("acc_sens", [an, xn_sym, i_s, yd_s, ps, Sa_s, Sxn_s, Si_s], [ca.vertcat(d_base, d_ks)])
+    Sacc_next = dacc(acc, xn, i, ydn, p, Sacc, Sx_next, Si)
     return ca.vertcat(Sx_next, Sc_next, Sacc_next)
 
 
-@lru_cache(maxsize=None)
-def kernel_functions(spec: KernelSpec) -> tuple[ca.Function, ca.Function, np.ndarray]:
-    """(``fold_step``, ``fold_finish``, Z0) of ``spec`` as SX Functions (see module docstring)."""
-    sc, cfg = spec.scenario, spec.cfg
-    from .simulation import initial_loop_state
+def _initial_plant_state(spec: KernelSpec, p) -> list:
+    """(y0, v0, P1_0, P2_0) with rule R7 applied to p (``param_input``) or the scenario (floats)."""
+    sc = spec.scenario
+    if not spec.param_input:
+        return list(sc.initial_state())
+    q = unpack(p)
+    P2 = 0.5 * (q["Ps"] + q["Pr"]) if sc.P2_0 is None else float(sc.P2_0)
+    P1 = P2 * q["A2"] / q["A1"] if sc.P1_0 is None else float(sc.P1_0)
+    return [float(sc.y0), float(sc.v0), P1, P2]
 
+
+@lru_cache(maxsize=None)
+def kernel_functions(spec: KernelSpec) -> tuple[ca.Function, ca.Function, object]:
+    """(``fold_step``, ``fold_finish``, Z0) of ``spec`` as SX Functions (see module docstring).
+
+    Without ``param_input`` Z0 is a numpy vector and the Functions take (Z, tk, yd_next, g) and
+    (Z, g); with it, Z0 is the Function ``fold_init(p) -> Z0`` and both take p as a last input.
+    """
+    spec = spec.structure()
+    sc, cfg = spec.scenario, spec.cfg
     sample = loop_sample(cfg).expand()
     nx, ng = sample.size1_in(0), sample.size1_in(2)
-    p = ca.DM(parameter_vector(sc))
-    par = sc.params
-    X0 = np.asarray(initial_loop_state(sc, cfg), float)
+    if spec.param_input:
+        p_in = ca.SX.sym("p", len(P_NAMES))
+        ref = [P_NAMES.index("yd_amp"), P_NAMES.index("yd_freq")]
+        p = ca.vertcat(*[ca.SX(sc.yd_amplitude) if k == ref[0] else ca.SX(sc.yd_frequency) if k == ref[1]
+                         else p_in[k] for k in range(len(P_NAMES))])
+    else:
+        p_in, p = None, ca.DM(parameter_vector(sc))
+    x0 = _initial_plant_state(spec, p)
+    yd0 = sc.yd_amplitude * math.sin(0.0)
+    X0 = x0 + initial_controller_state(cfg.controller, cfg.mode, float(sc.y0), yd0)
+    s, Ps, Pr = _limits(spec, p)
     g, tk, ydn = ca.SX.sym("g", ng), ca.SX.sym("tk"), ca.SX.sym("yd_next")
+    nks = len(KS_NAMES)
     if spec.kind == "objective":
-        Z = ca.SX.sym("Z", nx + 7)
-        X, Jsum, ext = Z[:nx], Z[nx], Z[nx + 1:]
-        Xn, _ = sample(X, tk, g, p)
-        e = ydn - Xn[0]
-        Zn = ca.vertcat(Xn, Jsum + ca.sqrt(e**2 + EPS_M**2), _extreme_update(ext, [Xn[0], Xn[2], Xn[3]]))
-        Z0 = np.concatenate([X0, [0.0], [-np.inf, np.inf] * 3])
+        n_acc = 7 + 2 * nks
+        acc_step = _objective_acc_step(spec, n_acc)
+        Z = ca.SX.sym("Z", nx + n_acc)
+        X = Z[:nx]
+        Xn, i = sample(X, tk, g, p)
+        Zn = ca.vertcat(Xn, acc_step(Z[nx:], Xn[:4], i, ydn, p))
+        Z0 = X0 + [0.0] + [-math.inf, math.inf] * 3 + [-math.inf] * nks + [0.0] * nks
         ns = len(spec.sens)
         if ns:
             S = ca.SX.sym("S", Z.numel(), ns)
@@ -264,52 +384,63 @@ def kernel_functions(spec: KernelSpec) -> tuple[ca.Function, ca.Function, np.nda
             for j, k in enumerate(spec.sens):
                 E[k, j] = 1
             if spec.resolved_method == "plant_jacobian":
-                Sn = _plant_jacobian_sensitivity(cfg, p, Z, S, E, g, tk, ydn, nx)
+                Sn = _plant_jacobian_sensitivity(cfg, p, Z, S, E, g, tk, ydn, nx, acc_step)
             else:
                 Sn = ca.jtimes(Zn, ca.vertcat(Z, g), ca.vertcat(S, E))
             Zin, Zout = ca.vertcat(Z, ca.vec(S)), ca.vertcat(Zn, ca.vec(Sn))
-            Z0 = np.concatenate([Z0, np.zeros(Z.numel() * ns)])
+            Z0 = Z0 + [0.0] * (Z.numel() * ns)
         else:
             Zin, Zout = Z, Zn
-        s, span = par.stroke, par.Ps - par.Pr
+        span = Ps - Pr
         Zf = ca.SX.sym("Z", Zin.numel())
         Zb = Zf[:Z.numel()]
         J = 1e3 * Zb[nx] / cfg.n_samples
-        hi_lo = Zb[nx + 1:]
-        c = ca.vertcat((hi_lo[0] - s) / s, (-hi_lo[1] - s) / s, (hi_lo[2] - par.Ps) / span,
-                       (par.Pr - hi_lo[3]) / span, (hi_lo[4] - par.Ps) / span, (par.Pr - hi_lo[5]) / span)
-        outs, names = [J, c], ["J", "c"]
+        hi_lo = Zb[nx + 1:nx + 7]
+        c = ca.vertcat((hi_lo[0] - s) / s, (-hi_lo[1] - s) / s, (hi_lo[2] - Ps) / span,
+                       (Pr - hi_lo[3]) / span, (hi_lo[4] - Ps) / span, (Pr - hi_lo[5]) / span)
+        m, Ssum = Zb[nx + 7:nx + 7 + nks], Zb[nx + 7 + nks:]
+        ks = m + ca.log(Ssum) / spec.ks_rho
+        outs, names = [J, c, ks, m], ["J", "c", "ks", "qmax"]
         if ns:
             Sf = ca.reshape(Zf[Z.numel():], Z.numel(), ns)
-            outs += [ca.jtimes(J, Zb, Sf), ca.jtimes(c, Zb, Sf)]
-            names += ["dJ", "dc"]
+            outs += [ca.jtimes(J, Zb, Sf), ca.jtimes(c, Zb, Sf), ca.jtimes(ks, Zb, Sf)]
+            names += ["dJ", "dc", "dks"]
     else:
-        Z = ca.SX.sym("Z", nx + 11)
-        X, Jsum, abs_sum, n_valid, alive, reason, ext = (Z[:nx], Z[nx], Z[nx + 1], Z[nx + 2], Z[nx + 3],
-                                                        Z[nx + 4], Z[nx + 5:])
-        Xn, _ = sample(X, tk, g, p)
+        Z = ca.SX.sym("Z", nx + 12)
+        X, Jsum, abs_sum, n_valid, alive, reason, ext, iabs = (Z[:nx], Z[nx], Z[nx + 1], Z[nx + 2], Z[nx + 3],
+                                                              Z[nx + 4], Z[nx + 5:nx + 11], Z[nx + 11])
+        Xn, i = sample(X, tk, g, p)
         e = ydn - Xn[0]
         finite = ca.SX(1)
         for k in range(nx):
             finite = ca.logic_and(finite, ca.fabs(Xn[k]) < np.inf)
-        stroke = par.stroke if getattr(sc, "has_chambers", True) else np.inf  # the reduced plant has none
+        stroke = s if getattr(sc, "has_chambers", True) else np.inf  # the reduced plant has none
         good = ca.logic_and(alive > 0, ca.logic_and(finite, ca.fabs(Xn[0]) < stroke))
         stopping = ca.logic_and(alive > 0, ca.logic_not(good))
         new_ext = _extreme_update(ext, [Xn[0], Xn[2], Xn[3]])
+        # i_k acts over [t_k, t_k+1): it counts while the run is alive at t_k (simulate's current[:stop])
         Zn = ca.vertcat(Xn, Jsum + ca.sqrt(e**2 + EPS_M**2), abs_sum + ca.if_else(good, ca.fabs(e), 0),
                         n_valid + ca.if_else(good, 1, 0), ca.if_else(good, 1, 0),
                         ca.if_else(stopping, ca.if_else(finite, 1, 2), reason),
-                        ca.if_else(good, new_ext, ext))
-        Z0 = np.concatenate([X0, [0.0, 0.0, 0.0, 1.0, 0.0], [X0[0], X0[0], X0[2], X0[2], X0[3], X0[3]]])
+                        ca.if_else(good, new_ext, ext),
+                        ca.if_else(ca.logic_and(alive > 0, ca.fabs(i) > iabs), ca.fabs(i), iabs))
+        Z0 = X0 + [0.0, 0.0, 0.0, 1.0, 0.0] + [X0[0], X0[0], X0[2], X0[2], X0[3], X0[3]] + [0.0]
         Zin, Zout = Z, Zn
         Zf = ca.SX.sym("Z", Z.numel())
-        outs = [ca.vertcat(1e3 * Zf[nx] / cfg.n_samples, Zf[nx + 1], Zf[nx + 2], Zf[nx + 4], Zf[nx + 5:])]
+        outs = [ca.vertcat(1e3 * Zf[nx] / cfg.n_samples, Zf[nx + 1], Zf[nx + 2], Zf[nx + 4], Zf[nx + 5:nx + 12])]
         names = ["stats"]
-    step = ca.Function("fold_step", [Zin, tk, ydn, g], [Zout], ["Z", "tk", "yd_next", "g"], ["Z_next"],
-                       {"cse": True})
-    finish = ca.Function("fold_finish", [Zf, g], outs, ["Z", "g"], names, {"cse": True})
+    pin = [p_in] if spec.param_input else []
+    pname = ["p"] if spec.param_input else []
+    step = ca.Function("fold_step", [Zin, tk, ydn, g] + pin, [Zout], ["Z", "tk", "yd_next", "g"] + pname,
+                       ["Z_next"], {"cse": True})
+    finish = ca.Function("fold_finish", [Zf, g] + pin, outs, ["Z", "g"] + pname, names, {"cse": True})
     assert not step.has_free() and not finish.has_free()
-    return step, finish, Z0
+    if spec.param_input:
+        init = ca.Function("fold_init", [p_in], [ca.vertcat(*[ca.SX(v) if isinstance(v, float) else v for v in Z0])],
+                           ["p"], ["Z0"], {"cse": True})
+        assert not init.has_free()
+        return step, finish, init
+    return step, finish, np.asarray(Z0, float)
 
 
 def reference_samples(spec: KernelSpec) -> np.ndarray:
@@ -321,14 +452,21 @@ def reference_samples(spec: KernelSpec) -> np.ndarray:
 
 def vm_kernel(spec: KernelSpec) -> ca.Function:
     """The kernel in CasADi's virtual machine: ``fold_step.mapaccum`` over N, then ``fold_finish``."""
+    spec = spec.structure()
     step, finish, Z0 = kernel_functions(spec)
     cfg = spec.cfg
     g = ca.MX.sym("g", step.size1_in(3))
     tk = ca.DM(sample_times(cfg)[:-1]).T
     yd = ca.DM(reference_samples(spec)).T
-    Zall = step.mapaccum("all_samples", cfg.n_samples)(ca.DM(Z0), tk, yd, g)
-    outs = finish.call([Zall[:, -1], g])
-    f = ca.Function(spec.label, [g], outs, ["g"], finish.name_out())
+    if spec.param_input:
+        p = ca.MX.sym("p", len(P_NAMES))
+        Zall = step.mapaccum("all_samples", cfg.n_samples)(Z0(p), tk, yd, g, p)
+        outs = finish.call([Zall[:, -1], g, p])
+        f = ca.Function(spec.label, [g, p], outs, ["g", "p"], finish.name_out())
+    else:
+        Zall = step.mapaccum("all_samples", cfg.n_samples)(ca.DM(Z0), tk, yd, g)
+        outs = finish.call([Zall[:, -1], g])
+        f = ca.Function(spec.label, [g], outs, ["g"], finish.name_out())
     assert not f.has_free()
     return f
 
@@ -345,20 +483,42 @@ def _c_sparsity(sp: ca.Sparsity) -> str:
 
 
 def kernel_source(spec: KernelSpec) -> str:
-    """C source of the compiled kernel: CasADi's code of fold_step/fold_finish plus the loop driver."""
+    """C source of the compiled kernel: CasADi's code of fold_step/fold_finish (and fold_init with
+    ``param_input``) plus the loop driver."""
+    spec = spec.structure()
     step, finish, Z0 = kernel_functions(spec)
     name = spec.label
     cfg = spec.cfg
     cg = ca.CodeGenerator(name, {"with_header": False, "with_export": True})
-    step_n, fin_n = f"{name}_step", f"{name}_finish"
-    for f, fname in ((step, step_n), (finish, fin_n)):
+    step_n, fin_n, init_n = f"{name}_step", f"{name}_finish", f"{name}_init"
+    parts = [(step, step_n), (finish, fin_n)] + ([(Z0, init_n)] if spec.param_input else [])
+    for f, fname in parts:
         cg.add(ca.Function(fname, f.sx_in(), f.call(f.sx_in()), f.name_in(), f.name_out(), {"cse": True}))
-    nz, nout = len(Z0), finish.n_out()
+    nz, nout = step.size1_in(0), finish.n_out()
+    nin = 2 if spec.param_input else 1
     yd = reference_samples(spec)
     lines = [cg.dump(), "", f"/* ---- loop driver of {name}: N = {cfg.n_samples} samples, Ts = {cfg.Ts!r} s ---- */",
              f"static const casadi_real {name}_YD[{len(yd)}] = {{{', '.join(repr(float(v)) for v in yd)}}};",
-             f"static const casadi_real {name}_Z0[{nz}] = {{{', '.join(_c_double(v) for v in Z0)}}};",
              f"static const casadi_int {name}_sp_g[] = {{{_c_sparsity(finish.sparsity_in(1))}}};"]
+    if spec.param_input:
+        lines.append(f"static const casadi_int {name}_sp_p[] = {{{_c_sparsity(finish.sparsity_in(2))}}};")
+        init_c = f"""  a[0] = p; r[0] = za;
+  if ({init_n}(a, r, iw, ws, 0)) return 1;"""
+        sp_in = f"i == 0 ? {name}_sp_g : i == 1 ? {name}_sp_p : 0"
+        name_in = 'i == 0 ? "g" : i == 1 ? "p" : 0'
+        p_decl, p_arg, p_fin = "  const casadi_real* p = arg[1];\n", " a[4] = p;", " a[2] = p;"
+        work3 = f"""  casadi_int a3, r3, i3, w3;
+  {init_n}_work(&a3, &r3, &i3, &w3);
+  if (a3 > a1) a1 = a3;
+  if (r3 > r1) r1 = r3;
+  if (i3 > i1) i1 = i3;
+  if (w3 > w1) w1 = w3;
+"""
+    else:
+        lines.append(f"static const casadi_real {name}_Z0[{nz}] = {{{', '.join(_c_double(v) for v in Z0)}}};")
+        init_c = f"  for (k = 0; k < {nz}; ++k) za[k] = {name}_Z0[k];"
+        sp_in, name_in = f"i == 0 ? {name}_sp_g : 0", 'i == 0 ? "g" : 0'
+        p_decl, p_arg, p_fin, work3 = "", "", "", ""
     for k in range(nout):
         lines.append(f"static const casadi_int {name}_sp_out{k}[] = {{{_c_sparsity(finish.sparsity_out(k))}}};")
     out_sp = ", ".join(f"{name}_sp_out{k}" for k in range(nout))
@@ -366,17 +526,17 @@ def kernel_source(spec: KernelSpec) -> str:
     lines.append(f"""
 static const casadi_int* {name}_sp_outs[{nout}] = {{{out_sp}}};
 static const char* {name}_names_out[{nout}] = {{{out_names}}};
-CASADI_SYMBOL_EXPORT casadi_int {name}_n_in(void) {{ return 1; }}
+CASADI_SYMBOL_EXPORT casadi_int {name}_n_in(void) {{ return {nin}; }}
 CASADI_SYMBOL_EXPORT casadi_int {name}_n_out(void) {{ return {nout}; }}
-CASADI_SYMBOL_EXPORT const char* {name}_name_in(casadi_int i) {{ return i == 0 ? "g" : 0; }}
+CASADI_SYMBOL_EXPORT const char* {name}_name_in(casadi_int i) {{ return {name_in}; }}
 CASADI_SYMBOL_EXPORT const char* {name}_name_out(casadi_int i) {{ return i >= 0 && i < {nout} ? {name}_names_out[i] : 0; }}
-CASADI_SYMBOL_EXPORT const casadi_int* {name}_sparsity_in(casadi_int i) {{ return i == 0 ? {name}_sp_g : 0; }}
+CASADI_SYMBOL_EXPORT const casadi_int* {name}_sparsity_in(casadi_int i) {{ return {sp_in}; }}
 CASADI_SYMBOL_EXPORT const casadi_int* {name}_sparsity_out(casadi_int i) {{ return i >= 0 && i < {nout} ? {name}_sp_outs[i] : 0; }}
 CASADI_SYMBOL_EXPORT int {name}_work(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw, casadi_int* sz_w) {{
   casadi_int a1, r1, i1, w1, a2, r2, i2, w2;
   {step_n}_work(&a1, &r1, &i1, &w1);
   {fin_n}_work(&a2, &r2, &i2, &w2);
-  if (sz_arg) *sz_arg = 1 + (a1 > a2 ? a1 : a2);
+{work3}  if (sz_arg) *sz_arg = {nin} + (a1 > a2 ? a1 : a2);
   if (sz_res) *sz_res = {nout} + (r1 > r2 ? r1 : r2);
   if (sz_iw) *sz_iw = i1 > i2 ? i1 : i2;
   if (sz_w) *sz_w = {2 * nz + 1} + (w1 > w2 ? w1 : w2);
@@ -384,18 +544,18 @@ CASADI_SYMBOL_EXPORT int {name}_work(casadi_int* sz_arg, casadi_int* sz_res, cas
 }}
 CASADI_SYMBOL_EXPORT int {name}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {{
   const casadi_real* g = arg[0];
-  const casadi_real** a = arg + 1;
+{p_decl}  const casadi_real** a = arg + {nin};
   casadi_real** r = res + {nout};
   casadi_real *za = w, *zb = w + {nz}, *tk = w + {2 * nz}, *ws = w + {2 * nz + 1}, *tmp;
   casadi_int k;
-  for (k = 0; k < {nz}; ++k) za[k] = {name}_Z0[k];
+{init_c}
   for (k = 0; k < {cfg.n_samples}; ++k) {{
     *tk = (casadi_real)k * {cfg.Ts!r};
-    a[0] = za; a[1] = tk; a[2] = {name}_YD + k; a[3] = g; r[0] = zb;
+    a[0] = za; a[1] = tk; a[2] = {name}_YD + k; a[3] = g;{p_arg} r[0] = zb;
     if ({step_n}(a, r, iw, ws, 0)) return 1;
     tmp = za; za = zb; zb = tmp;
   }}
-  a[0] = za; a[1] = g;
+  a[0] = za; a[1] = g;{p_fin}
   for (k = 0; k < {nout}; ++k) r[k] = res[k];
   return {fin_n}(a, r, iw, ws, 0);
 }}
@@ -403,9 +563,19 @@ CASADI_SYMBOL_EXPORT int {name}(const casadi_real** arg, casadi_real** res, casa
     return "\n".join(lines)
 
 
-@lru_cache(maxsize=None)
 def kernel(spec: KernelSpec, compiled: bool = True) -> ca.Function:
-    """The kernel of ``spec`` as a Function of the gains ``g``: compiled and cached, else the VM."""
+    """The kernel of ``spec`` as a Function of the gains ``g`` (and ``p`` with ``param_input``):
+    compiled and cached, else the VM. Every member of one structure shares one kernel."""
+    return _kernel(spec.structure(), compiled)
+
+
+def clear_kernel_cache() -> None:
+    """Forget the kernels loaded by this process (the disk cache stays)."""
+    _kernel.cache_clear()
+
+
+@lru_cache(maxsize=None)
+def _kernel(spec: KernelSpec, compiled: bool) -> ca.Function:
     if compiled:
         compiler = find_compiler()
         if compiler is None:
@@ -422,3 +592,6 @@ def kernel(spec: KernelSpec, compiled: bool = True) -> ca.Function:
                 _say_once(f"failed-{spec.label}", f"compiling {spec.label} failed ({str(exc)[:200]}); "
                                                   "using CasADi's virtual machine")
     return vm_kernel(spec)
+
+
+kernel.cache_clear = clear_kernel_cache  # the name callers used when ``kernel`` itself was lru_cached

@@ -55,3 +55,78 @@ def test_bad_gain_matrix_is_input_error():
         batch_metrics("paper", "pd", [[1.0, 2.0, 3.0]], horizon=0.01)
     with pytest.raises(InputError):
         batch_metrics("paper", "pd", [[np.nan, 1.0]], horizon=0.01)
+
+
+# ------------------------------------------------------------------ plants, margins, chunking
+from ehss_sym.scenario import preset, with_overrides  # noqa: E402
+
+PLANTS = [with_overrides(preset("paper"), d) for d in
+          ({}, {"m": 7.7}, {"Ps": 1.8e6, "fb_amplitude": 0.1}, {"V0": 1.035e-4}, {"beta": 1.6e7, "Ct": 1.6e-11})]
+
+
+def _check_plants(res, gain_rows, horizon):
+    """Each run against ``simulate`` on its own plant (rk): status, n_valid, MAE (1e-12), max |i| (1e-14)
+    and the margins from the simulated arrays and that plant's own Ps, Pr, V0, A1."""
+    for k, (m, g) in enumerate(zip(PLANTS, gain_rows)):
+        ref = simulate(m, "pd", list(g), integrator="rk", horizon=horizon)
+        par = m.params
+        assert res.status[k] == ref.status, k
+        assert res.n_valid[k] == len(ref.t) - 1
+        assert res.mae_mm[k] == pytest.approx(ref.metrics.mae_mm, rel=1e-12)
+        assert res.i_absmax[k] == pytest.approx(ref.metrics.max_abs_current, rel=1e-14)
+        y_abs = np.max(np.abs(ref.y))
+        assert res.stroke_margin_m[k] == pytest.approx(par.stroke - y_abs, rel=1e-12)
+        assert res.min_chamber_volume_m3[k] == pytest.approx(par.V0 - par.A1 * y_abs, rel=1e-12)
+        pm = min(ref.P1.min() - par.Pr, par.Ps - ref.P1.max(), ref.P2.min() - par.Pr, par.Ps - ref.P2.max())
+        assert res.pressure_margin_pa[k] == pytest.approx(pm, rel=1e-9, abs=1e-6)
+
+
+def test_one_gain_row_over_many_plants_matches_simulate_on_each_plant():
+    """PD (45, 14) over 1 s: ok on the paper plant, left_domain with m + 10 % (a pressure over its own Ps)
+    and with Ps = 1.8 MPa, invalid with V0 - 10 %: status uses each plant's own Ps, Pr, stroke."""
+    res = batch_metrics("paper", "pd", [[45.0, 14.0]], horizon=1.0, plants=PLANTS)
+    _check_plants(res, [[45.0, 14.0]] * len(PLANTS), 1.0)
+    assert res.status[:4] == ("ok", "left_domain", "left_domain", "invalid")
+    assert res.pressure_margin_pa[0] > 0 > res.pressure_margin_pa[1]
+
+
+def test_one_gain_row_per_plant_matches_simulate():
+    rows = [[45.0, 14.0], [2.0, 0.06], [500.0, 0.01], [20.0, 2.0], [45.0, 14.0]]
+    res = batch_metrics("paper", "pd", rows, horizon=0.5, plants=PLANTS)
+    _check_plants(res, rows, 0.5)
+
+
+def test_nominal_batch_reports_current_and_margins():
+    res = batch_metrics("paper", "pd", PD_SETS, horizon=0.5)
+    for k, g in enumerate(PD_SETS):
+        ref = simulate("paper", "pd", g, integrator="rk", horizon=0.5)
+        assert res.i_absmax[k] == pytest.approx(ref.metrics.max_abs_current, rel=1e-14)
+        assert res.stroke_margin_m[k] == pytest.approx(ref.scenario.params.stroke - np.max(np.abs(ref.y)), rel=1e-12)
+
+
+def test_chunking_workers_and_executor_do_not_change_a_single_bit():
+    from ehss_sym.batch import evaluate_batch
+    from ehss_sym.executor import SerialExecutor, get_executor
+    from ehss_sym.fastpath import KernelSpec
+    from ehss_sym.plant import parameter_vector
+    from ehss_sym.simulation import loop_config
+
+    sc = preset("paper").with_horizon(0.2)
+    rng = np.random.default_rng(3)
+    G = np.vstack([10 ** rng.uniform(0, 2.5, 13), 10 ** rng.uniform(-1, 1.5, 13)])
+    P = np.array([parameter_vector(PLANTS[k % len(PLANTS)]) for k in range(13)]).T
+    spec = KernelSpec(sc, loop_config(sc, "pd", "sampled", "rk", 4), "metrics", param_input=True)
+    a = evaluate_batch(spec, G, P=P, executor=SerialExecutor(), chunk=13)
+    b = evaluate_batch(spec, G, P=P, executor=get_executor(2), chunk=1)
+    c = evaluate_batch(spec, G, P=P, executor=get_executor(2), chunk=4)
+    assert a.tobytes() == b.tobytes() == c.tobytes()
+
+
+def test_bad_plants_are_input_errors():
+    with pytest.raises(InputError, match="horizon"):  # the scenario's 5 s against a 0.2 s plant
+        batch_metrics("paper", "pd", [[45.0, 14.0]], plants=[preset("paper").with_horizon(0.2)])
+    with pytest.raises(InputError, match="yd_amplitude"):
+        batch_metrics("paper", "pd", [[45.0, 14.0]], horizon=0.1,
+                      plants=[with_overrides(preset("paper"), {"yd_amplitude": 0.5})])
+    with pytest.raises(InputError, match="gain rows"):
+        batch_metrics("paper", "pd", [[45.0, 14.0]] * 2, horizon=0.1, plants=PLANTS[:3])

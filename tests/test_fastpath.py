@@ -16,7 +16,9 @@ import pytest
 from ehss_sym import fastpath
 from ehss_sym.closedloop import closed_loop, sample_times
 from ehss_sym.fastpath import CONSTRAINT_NAMES, STATS, KernelSpec, kernel, vm_kernel
+from ehss_sym import simulate
 from ehss_sym.plant import parameter_vector
+from ehss_sym.scenario import preset, with_overrides
 from ehss_sym.simulation import initial_loop_state, loop_config, resolve_scenario
 from tuning.bandwidth import adrc_from_bandwidths
 from ehss_sym.gains import gains_vector
@@ -24,9 +26,11 @@ from ehss_sym.gains import gains_vector
 HAVE_CC = fastpath.find_compiler() is not None
 
 
-def spec(controller: str, horizon: float, kind: str = "objective", sens=(), method: str = "auto") -> KernelSpec:
-    sc = resolve_scenario("paper", horizon)
-    return KernelSpec(sc, loop_config(sc, controller, "sampled", "rk", 4, 1e-8, 1e-10), kind, tuple(sens), method)
+def spec(controller: str, horizon: float, kind: str = "objective", sens=(), method: str = "auto",
+         scenario="paper", param_input: bool = False) -> KernelSpec:
+    sc = resolve_scenario(scenario, horizon)
+    return KernelSpec(sc, loop_config(sc, controller, "sampled", "rk", 4, 1e-8, 1e-10), kind, tuple(sens), method,
+                      param_input)
 
 
 def plain_Jc(sp: KernelSpec, g) -> tuple[float, np.ndarray]:
@@ -44,8 +48,10 @@ def plain_Jc(sp: KernelSpec, g) -> tuple[float, np.ndarray]:
     return float(J), c
 
 
-def outputs(f, g) -> list[np.ndarray]:
-    return [np.array(v, float) for v in f(g)] if f.n_out() > 1 else [np.array(f(g), float)]
+def outputs(f, g, p=None) -> list[np.ndarray]:
+    """The kernel's outputs in order; with p, called as ``f(g=..., p=...)``."""
+    out = f(g=g) if p is None else f(g=g, p=p)
+    return [np.array(out[n], float) for n in f.name_out()]
 
 
 def rel(a, b, floor):
@@ -62,7 +68,8 @@ def test_compiled_kernel_matches_vm_values_and_gradients():
     sp = spec("pd", 0.2, sens=(0, 1))
     comp, vm = kernel(sp), vm_kernel(sp)
     assert comp.class_name() == "External", "a compiler exists: the kernel must be compiled"
-    for name, a, b in zip(("J", "c", "dJ", "dc"), outputs(comp, PD_G), outputs(vm, PD_G)):
+    assert comp.name_out() == vm.name_out() == ["J", "c", "ks", "qmax", "dJ", "dc", "dks"]
+    for name, a, b in zip(comp.name_out(), outputs(comp, PD_G), outputs(vm, PD_G)):
         assert rel(a, b, 1e-12) <= 1e-10, name
 
 
@@ -72,7 +79,8 @@ def test_kernel_values_equal_plain_closed_loop_and_gradients_match_central_fd(co
     chain rule to log-gains) match central FD of the plain trajectory (h = 1e-5, tol 1e-5, floor 1e-6)."""
     sens = (0, 1) if controller == "pd" else tuple(range(1, 8))
     sp = spec(controller, horizon, sens=sens)
-    J, c, dJ, dc = outputs(vm_kernel(sp), g)
+    out = dict(zip(vm_kernel(sp).name_out(), outputs(vm_kernel(sp), g)))
+    J, c, dJ, dc = out["J"], out["c"], out["dJ"], out["dc"]
     J0, c0 = plain_Jc(sp, g)
     assert J.item() == pytest.approx(J0, rel=1e-12)
     np.testing.assert_allclose(c.ravel(), c0, rtol=0, atol=1e-12)
@@ -104,9 +112,9 @@ def fresh(tmp_path, monkeypatch):
     work.mkdir()
     monkeypatch.setenv(fastpath.CACHE_ENV, str(cache))
     monkeypatch.chdir(work)
-    kernel.cache_clear()
+    fastpath.clear_kernel_cache()
     yield cache, work
-    kernel.cache_clear()
+    fastpath.clear_kernel_cache()
 
 
 @pytest.mark.skipif(not HAVE_CC, reason="no C compiler: nothing is compiled")
@@ -118,7 +126,7 @@ def test_second_build_hits_the_disk_cache_and_writes_nothing_else(fresh):
     c0, h0 = STATS.compiles, STATS.cache_hits
     a = outputs(kernel(sp), PD_G)
     assert (STATS.compiles, STATS.cache_hits) == (c0 + 1, h0)
-    kernel.cache_clear()
+    fastpath.clear_kernel_cache()
     b = outputs(kernel(sp), PD_G)
     assert (STATS.compiles, STATS.cache_hits) == (c0 + 1, h0 + 1)
     np.testing.assert_array_equal(a[0], b[0])
@@ -149,3 +157,130 @@ def test_kernel_spec_rejects_cvodes_and_bad_kinds():
         KernelSpec(sc, loop_config(sc, "pd", "sampled", "cvodes", 4, 1e-8, 1e-10))
     with pytest.raises(Exception, match="kind"):
         KernelSpec(sc, loop_config(sc, "pd", "sampled", "rk", 4, 1e-8, 1e-10), "nope")
+
+
+# ----------------------------------------------------------------- parameter input, KS aggregates
+PERTURBED = {"m": 7.7, "beta": 1.8e7, "kq": 3.157e-4, "Ps": 2.2e6, "V0": 1.035e-4, "fb_amplitude": 0.1}
+
+
+def member(horizon: float):
+    return with_overrides(preset("paper"), PERTURBED)
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_param_input_kernel_equals_the_folded_kernel_of_each_plant(compiled):
+    """PD over 0.2 s, both gains: one param_input kernel, called with p of the paper plant and of a
+    perturbed one (m, beta, kq, Ps, V0, disturbance), gives the numbers of the kernel with that plant's
+    numbers folded in (1e-12 relative, floor 1e-12), and J, c equal the plain closed_loop run of that
+    plant (1e-12). Compiled: the same kernel object serves both plants (one compile)."""
+    if compiled and not HAVE_CC:
+        pytest.skip("no C compiler")
+    for sc in (preset("paper"), member(0.2)):
+        sp = spec("pd", 0.2, sens=(0, 1), scenario=sc, param_input=True)
+        f = kernel(sp, compiled)
+        assert f is kernel(spec("pd", 0.2, sens=(0, 1), param_input=True), compiled)
+        assert f.name_in() == ["g", "p"] and (f.class_name() == "External") == compiled
+        got = outputs(f, PD_G, parameter_vector(sc.with_horizon(0.2)))
+        folded = outputs(kernel(spec("pd", 0.2, sens=(0, 1), scenario=sc), compiled), PD_G)
+        assert len(got) == len(folded) == 7
+        for name, a, b in zip(f.name_out(), got, folded):
+            assert rel(a, b, 1e-12) <= 1e-12, name
+        J0, c0 = plain_Jc(spec("pd", 0.2, scenario=sc), PD_G)
+        assert got[0].item() == pytest.approx(J0, rel=1e-12)
+        np.testing.assert_allclose(got[1].ravel(), c0, rtol=0, atol=1e-12)
+
+
+def _ks_from_simulation(sc, controller, g, horizon, rho):
+    """KS and hard maxima of the 8 quantities from ``simulate`` (rk, 4 substeps): numpy log-sum-exp."""
+    r = simulate(sc, controller, list(g), integrator="rk", substeps=4, horizon=horizon)
+    assert r.status != "invalid" and len(r.current) == len(r.t) - 1
+    par = sc.params
+    s, span = par.stroke, par.Ps - par.Pr
+    y, P1, P2, i = r.y[1:], r.P1[1:], r.P2[1:], r.current
+    q = [y / s, -y / s, (P1 - par.Pr) / span, -(P1 - par.Pr) / span, (P2 - par.Pr) / span,
+         -(P2 - par.Pr) / span, i, -i]
+    ks = np.array([np.logaddexp.reduce(rho * qj) / rho for qj in q])
+    return ks, np.array([qj.max() for qj in q])
+
+
+@pytest.mark.parametrize("controller, horizon, g", [("pd", 0.2, PD_G), ("adrc", 0.05, ADRC_G)])
+def test_ks_and_qmax_equal_numpy_log_sum_exp_of_a_simulated_trajectory(controller, horizon, g):
+    """VM param_input objective kernel on the perturbed plant vs numpy's logaddexp over the trajectory of
+    ``simulate`` (the plain closed_loop, rk 4 substeps): ks and qmax to 1e-12 relative (floor 1); also
+    max q <= ks <= max q + log(N)/rho (rho = 200 and rho = 5)."""
+    sc = member(horizon).with_horizon(horizon)
+    for rho in (200.0, 5.0):
+        sp = KernelSpec(sc, loop_config(sc, controller, "sampled", "rk", 4), "objective", (), "auto", True, rho)
+        out = dict(zip(vm_kernel(sp).name_out(), outputs(vm_kernel(sp), g, parameter_vector(sc))))
+        ks0, qmax0 = _ks_from_simulation(sc, controller, g, horizon, rho)
+        assert rel(out["ks"].ravel(), ks0, 1.0) <= 1e-12  # floor 1: ks(-i) is ~1e-14 (a cancellation)
+        assert rel(out["qmax"].ravel(), qmax0, 1.0) <= 1e-12
+        n = sc.n_samples
+        assert np.all(out["ks"].ravel() >= qmax0 - 1e-12)
+        assert np.all(out["ks"].ravel() <= qmax0 + np.log(n) / rho + 1e-12)
+
+
+@pytest.mark.parametrize("controller, horizon, g, method", [("pd", 0.1, PD_G, "forward"),
+                                                            ("adrc", 0.05, ADRC_G, "plant_jacobian"),
+                                                            ("adrc", 0.05, ADRC_G, "forward")])
+def test_dks_matches_central_finite_differences_of_ks(controller, horizon, g, method):
+    """dks (param_input, perturbed plant, VM) against central FD of the kernel's own ks in log-gain
+    (h = 1e-5; the KS is smooth, FD error ~h^2; tol 1e-5 relative to the largest entry of each
+    quantity's row, since FD rounding is ~1e-16 |ks| / h there). rho = 50 so the
+    aggregate is not dominated by one sample (the FD sees the sum)."""
+    sc = member(horizon).with_horizon(horizon)
+    sens = (0, 1) if controller == "pd" else tuple(range(1, 8))
+    sp = KernelSpec(sc, loop_config(sc, controller, "sampled", "rk", 4), "objective", sens, method, True, 50.0)
+    f = vm_kernel(sp)
+    p = parameter_vector(sc)
+    out = f(g=g, p=p)
+    dks = np.array(out["dks"]) * np.array([g[k] for k in sens])
+    h = 1e-5
+    fd = np.zeros_like(dks)
+    for j, k in enumerate(sens):
+        gp, gm = list(g), list(g)
+        gp[k] *= np.exp(h)
+        gm[k] *= np.exp(-h)
+        fd[:, j] = (np.array(f(g=gp, p=p)["ks"]) - np.array(f(g=gm, p=p)["ks"])).ravel() / (2 * h)
+    assert np.all(np.isfinite(dks))
+    scale = np.maximum(np.max(np.abs(fd), axis=1, keepdims=True), 1e-6)  # per quantity (floor 1e-6)
+    assert np.max(np.abs(dks - fd) / scale) <= 1e-5
+
+
+def test_ks_rho_is_part_of_the_key_and_checked():
+    sc = resolve_scenario("paper", 0.01)
+    cfg = loop_config(sc, "pd", "sampled", "rk", 4)
+    a, b = KernelSpec(sc, cfg, ks_rho=200.0), KernelSpec(sc, cfg, ks_rho=100.0)
+    assert a != b and a.structure() == a
+    with pytest.raises(Exception, match="ks_rho"):
+        KernelSpec(sc, cfg, ks_rho=0.0)
+    # plants of one structure share the key; another reference or horizon does not
+    m = with_overrides(sc, {"m": 9.0, "fb_amplitude": 0.0})
+    assert KernelSpec(m, cfg, param_input=True).structure() == KernelSpec(sc, cfg, param_input=True).structure()
+    r = with_overrides(sc, {"yd_amplitude": 0.5})
+    assert KernelSpec(r, cfg, param_input=True).structure() != KernelSpec(sc, cfg, param_input=True).structure()
+
+
+def test_metrics_kernel_reports_max_abs_current_as_simulate():
+    """i_absmax of the metrics kernel == simulate's max |current| (rk): a finished PD run and one that stops."""
+    for g in ([45.0, 14.0], [500.0, 0.01]):
+        sp = spec("pd", 0.5, kind="metrics")
+        stats = outputs(vm_kernel(sp), g)[0].ravel()
+        r = simulate("paper", "pd", g, integrator="rk", substeps=4, horizon=0.5)
+        assert stats[fastpath.METRIC_NAMES.index("i_absmax")] == pytest.approx(r.metrics.max_abs_current, rel=1e-14)
+
+
+@pytest.mark.skipif(not HAVE_CC, reason="no C compiler: nothing is compiled")
+def test_compiled_param_input_adrc_objective_matches_the_vm():
+    """The tuner's call: ``kernel(KernelSpec(sc, cfg, "objective", sens, param_input=True))(g=, p=)``,
+    ADRC with 7 gains over 0.05 s on the perturbed plant: compiled == VM to 1e-10 (floor 1e-12)."""
+    sc = member(0.05).with_horizon(0.05)
+    sp = KernelSpec(sc, loop_config(sc, "adrc", "sampled", "rk", 4), "objective", tuple(range(1, 8)),
+                    param_input=True)
+    comp, vm = kernel(sp), vm_kernel(sp)
+    assert comp.class_name() == "External"
+    p = parameter_vector(sc)
+    for name, a, b in zip(comp.name_out(), outputs(comp, ADRC_G, p), outputs(vm, ADRC_G, p)):
+        assert a.shape == b.shape and rel(a, b, 1e-12) <= 1e-10, name
+    out = comp(g=ADRC_G, p=p)
+    assert out["ks"].shape == (8, 1) and out["dks"].shape == (8, 7) and out["qmax"].shape == (8, 1)
