@@ -33,6 +33,9 @@ stroke_margin = 150.0
 """
 RANGES = {"m": (6.0, 8.0), "Ps": (1.9e6, 2.1e6), "fb_amplitude": (0.0, 0.1)}
 PRESSURE_MARGIN, STROKE_MARGIN_MM = 0.05, 150.0
+# The same plants with only a current limit: `pd b` peaks at 10.72..10.96 A over them (measured).
+CURRENT_TOML = SET_TOML.split("[margins]")[0] + "[margins]\ncurrent_limit = 10.8\n"
+CURRENT_LIMIT = 10.8
 GAIN_SETS = [
     {"controller": "pd", "label": "a", "gains": {"Kp": 10.0, "Kd": 0.5}},        # every margin held
     {"controller": "pd", "label": "b", "gains": {"Kp": 20.0, "Kd": 2.0}},        # split by the margins
@@ -59,29 +62,46 @@ def run(out, gains, uset, *extra):
     return robustness.main(argv)
 
 
-def truth(controller, gains):
-    """(status, MAE, ok) per drawn plant from direct simulate runs, margins judged from the arrays."""
+def drawn_rows():
+    """The plants' (m, Ps, fb_amplitude), re-drawn with numpy's documented generator."""
     lo = np.array([v[0] for v in RANGES.values()])
     hi = np.array([v[1] for v in RANGES.values()])
-    rows = lo + (hi - lo) * np.random.default_rng(SEED).random((N, len(RANGES)))
-    out = []
-    for m, Ps, fb in rows:
-        from ehss_sym.scenario import preset, with_overrides
+    return lo + (hi - lo) * np.random.default_rng(SEED).random((N, len(RANGES)))
 
-        sc = with_overrides(preset("paper"), {"m": m, "Ps": Ps, "fb_amplitude": fb})
-        r = simulate(sc, controller, gains, integrator="rk", substeps=SUBSTEPS, horizon=HORIZON)
-        Pr = 0.5e5
+
+def simulations(controller, gains):
+    """Direct ``simulate`` runs (rk, the same substeps) on the drawn plants."""
+    from ehss_sym.scenario import preset, with_overrides
+
+    return [simulate(with_overrides(preset("paper"), {"m": m, "Ps": Ps, "fb_amplitude": fb}), controller, gains,
+                     integrator="rk", substeps=SUBSTEPS, horizon=HORIZON) for m, Ps, fb in drawn_rows()]
+
+
+def truth(controller, gains, pressure_margin=PRESSURE_MARGIN, stroke_margin_mm=STROKE_MARGIN_MM,
+          current_limit=None):
+    """(status, MAE, ok, max |i|) per drawn plant, the margins judged from the simulated arrays."""
+    out = []
+    for (m, Ps, fb), r in zip(drawn_rows(), simulations(controller, gains)):
+        Pr = 0.5e5                                       # Table I
         span = Ps - Pr
-        p_lo, p_hi = Pr + PRESSURE_MARGIN * span, Ps - PRESSURE_MARGIN * span
+        p_lo, p_hi = Pr + pressure_margin * span, Ps - pressure_margin * span
         stroke = 1.15e-4 / 1.77e-4                       # V0/A1, Table I
+        i_max = float(np.abs(r.current).max())
         held = (r.P1.min() >= p_lo and r.P1.max() <= p_hi and r.P2.min() >= p_lo and r.P2.max() <= p_hi
-                and np.abs(r.y).max() <= stroke - 1e-3 * STROKE_MARGIN_MM)
-        out.append((r.status, r.metrics.mae_mm, bool(r.status == "ok" and held)))
+                and np.abs(r.y).max() <= stroke - 1e-3 * stroke_margin_mm
+                and (current_limit is None or i_max <= current_limit))
+        out.append((r.status, r.metrics.mae_mm, bool(r.status == "ok" and held), i_max))
     return out
 
 
-def test_counts_match_direct_simulations(tmp_path, inputs):
+@pytest.mark.parametrize("margins", ["pressure_stroke", "current"])
+def test_counts_match_direct_simulations(tmp_path, inputs, margins):
     gains, uset = inputs
+    kw = {}
+    if margins == "current":
+        uset = str(tmp_path / "current.toml")
+        open(uset, "w").write(CURRENT_TOML)
+        kw = dict(pressure_margin=0.0, stroke_margin_mm=0.0, current_limit=CURRENT_LIMIT)
     assert run(tmp_path / "out", gains, uset, "--workers", 1) == 0
     report = json.loads((tmp_path / "out" / "robustness.json").read_text())
     with open(tmp_path / "out" / "robustness_runs.csv", newline="") as fh:
@@ -89,13 +109,14 @@ def test_counts_match_direct_simulations(tmp_path, inputs):
     seen_ok = set()
     for s, e in zip(GAIN_SETS, report["gain_sets"]):
         assert (e["controller"], e["label"], e["samples"]) == (s["controller"], s["label"], N)
-        want = truth(s["controller"], s["gains"])
+        want = truth(s["controller"], s["gains"], **kw)
         mine = [r for r in rows if (r["controller"], r["label"]) == (s["controller"], s["label"])]
         assert [r["status"] for r in mine] == [w[0] for w in want]
         assert [r["ok"] == "1" for r in mine] == [w[2] for w in want], s["label"]
         for r, w in zip(mine, want):
             # same RK4 discretisation: the batch kernel and simulate agree to rounding
             assert float(r["mae_mm"]) == pytest.approx(w[1], rel=1e-9)
+            assert float(r["i_absmax_a"]) == pytest.approx(w[3], rel=1e-9)
         assert e["ok"] == sum(w[2] for w in want)
         assert e["fraction_ok"] == sum(w[2] for w in want) / N
         for st in ("ok", "left_domain", "invalid", "diverged"):
@@ -108,18 +129,18 @@ def test_counts_match_direct_simulations(tmp_path, inputs):
     # the test can fail: the sets span all-ok, split, none-ok; the split one is strictly inside (0, 1)
     by_label = {e["label"]: e for e in report["gain_sets"]}
     assert by_label["a"]["fraction_ok"] == 1.0
-    assert 0.0 < by_label["b"]["fraction_ok"] < 1.0
+    assert 0.0 < by_label["b"]["fraction_ok"] < 1.0 and by_label["b"]["margins_violated"] > 0
     assert by_label["tuned"]["fraction_ok"] == 0.0 and by_label["paper"]["counts"]["invalid"] == N
-    assert by_label["b"]["margins_violated"] > 0
+    if margins == "current":
+        i_max = [float(r["i_absmax_a"]) for r in rows if r["label"] == "b"]
+        assert min(i_max) < CURRENT_LIMIT < max(i_max)
 
 
 def test_worst_sample_is_the_largest_mae_or_a_failure(tmp_path, inputs):
     gains, uset = inputs
     assert run(tmp_path / "out", gains, uset, "--workers", 1) == 0
     report = json.loads((tmp_path / "out" / "robustness.json").read_text())
-    lo = np.array([v[0] for v in RANGES.values()])
-    hi = np.array([v[1] for v in RANGES.values()])
-    rows = lo + (hi - lo) * np.random.default_rng(SEED).random((N, len(RANGES)))
+    rows = drawn_rows()
     a = report["gain_sets"][0]                          # all ok: the largest MAE
     maes = [w[1] for w in truth("pd", GAIN_SETS[0]["gains"])]
     assert a["worst"]["sample"] == int(np.argmax(maes))
@@ -225,3 +246,45 @@ def test_bad_gains_file_exit_2(tmp_path, capsys, content, fragment):
     err = capsys.readouterr().err
     assert code == 2 and err.count("\n") == 1 and fragment in err, err
     assert os.listdir(out) == []
+
+
+def test_shared_kernel_and_per_member_paths_agree():
+    """The param_input kernel over all members (compiled) and batch_metrics per member (VM) agree."""
+    from ehss_sym.scenario import preset
+    from tuning.uncertainty import UncertaintySet, sample
+
+    sc = preset("paper").with_horizon(0.2)
+    u = UncertaintySet("r", tuple((k, lo, hi) for k, (lo, hi) in RANGES.items()))
+    assert robustness.plant_input_ok(sc, u)
+    assert not robustness.plant_input_ok(sc, UncertaintySet("ref", (("yd_amplitude", 0.5, 0.7),)))
+    assert not robustness.plant_input_ok(sc, UncertaintySet("y0", (("m", 6.0, 8.0), ("y0", 0.0, 0.01))))
+    members = sample(sc, u, 4, 1)
+    G = np.array([[10.0, 0.5], [47.72335405343945, 14.721888087817316]])
+    shared = robustness.evaluate_members("pd", G, members, "sampled", SUBSTEPS, scenario=sc)
+    alone = robustness.evaluate_members("pd", G, members, "sampled", SUBSTEPS)
+    for rs, ra in zip(shared, alone):
+        for a, b in zip(rs, ra):
+            assert a[0] == b[0] and a[2] == b[2]                      # status, n_valid
+            np.testing.assert_allclose([a[1], a[4], a[5], a[6]], [b[1], b[4], b[5], b[6]], rtol=1e-12)
+
+
+def test_reference_ranges_take_the_per_member_path(tmp_path, inputs):
+    """A set over the reference amplitude (not a kernel input) runs member by member; still = simulate."""
+    gains, _ = inputs
+    uset = tmp_path / "ref.toml"
+    uset.write_text("[ranges]\nyd_amplitude = [0.3, 0.7]\n")
+    out = tmp_path / "out"
+    os.makedirs(out)
+    assert robustness.main(["--gains", gains, "--robust", str(uset), "--samples", "3", "--seed", "2", "--horizon",
+                            "0.2", "--out", str(out), "--quiet", "--workers", "1"]) == 0
+    with open(out / "robustness_runs.csv", newline="") as fh:
+        rows = [r for r in csv.DictReader(fh) if r["label"] == "b"]
+    amps = 0.3 + (0.7 - 0.3) * np.random.default_rng(2).random((3, 1))[:, 0]
+    from ehss_sym.scenario import preset, with_overrides
+
+    for r, a in zip(rows, amps):
+        assert float(r["yd_amplitude"]) == a
+        sim = simulate(with_overrides(preset("paper"), {"yd_amplitude": a}), "pd", GAIN_SETS[1]["gains"],
+                       integrator="rk", substeps=SUBSTEPS, horizon=0.2)
+        assert r["status"] == sim.status
+        assert float(r["mae_mm"]) == pytest.approx(sim.metrics.mae_mm, rel=1e-9)

@@ -22,7 +22,9 @@ evaluated through ``ehss_sym.executor.get_executor``; every run is deterministic
 byte-identical for any number of workers. No wall time goes into the files.
 
 Evaluation: the fast path of ``ehss_sym.batch.batch_metrics`` (fixed-step RK4, ``--substeps`` per
-sample, as the tuner uses); see ``evaluate_members``.
+sample, as the tuner uses): one compiled kernel with the plant parameters as a runtime input for
+all members (``plants=``), or per member when the set ranges over a field that kernel fixes (the
+reference, the initial state); see ``evaluate_members``.
 
 Exit status: 0 done (whatever the fraction ok); 2 bad input (one line, nothing written);
 1 internal failure; 130 interrupted (nothing written).
@@ -48,6 +50,7 @@ from ehss_sym.cli import _positive_float, _positive_int, debug_enabled
 from ehss_sym.controllers import MODES
 from ehss_sym.errors import InputError
 from ehss_sym.executor import get_executor
+from ehss_sym.fastpath import structural_scenario
 from ehss_sym.gains import CONTROLLERS, gains_dict, gains_vector, make_gains
 from ehss_sym.margins import DesignMargins
 from ehss_sym.overrides import apply_overrides, parse_overrides
@@ -64,7 +67,9 @@ DEFAULT_SUBSTEPS = 8
 TARGET_FRACTION_OK = 0.99
 """What a ``robust`` set must keep (issue: fraction_ok >= 0.99)."""
 CHUNK = 25
-"""Plants per task: fixed, so the split never depends on the number of workers."""
+"""Plants per task of the per-member path: fixed, so the split never depends on the workers."""
+BLOCK = 200
+"""Plants per progress step (and per ``batch_metrics`` call of the shared-kernel path)."""
 OUTPUT_FILES: tuple[str, ...] = ("robustness.json", "robustness.md", "robustness_runs.csv", "figures/robustness.png")
 """Written together into ``--out`` (paths relative to it)."""
 STATUS_ORDER: tuple[str, ...] = ("ok", "left_domain", "invalid", "diverged")
@@ -103,7 +108,7 @@ class RunRecord:
     n_valid: int
     """Samples t_1.. the MAE uses (N for a run that finished; fewer after an invalid/diverged stop)."""
     i_absmax: float | None
-    """max |i| over the run [A] (None: not reported by this build's batch path)."""
+    """max |i_k| over the currents applied while the run was valid [A] (None: not finite)."""
     stroke_margin_mm: float | None
     """V0/A1 - max |y| over the valid samples [mm] (None for ``invalid``/``diverged`` runs)."""
     pressure_margin: float | None
@@ -117,48 +122,66 @@ class RunRecord:
         return SEVERITY.get(self.status, 0 if self.ok else 1)
 
 
-def run_record(status: str, mae_mm, n_valid: int, extremes, i_absmax, params, margins: DesignMargins) -> RunRecord:
-    """The record of one run from its batch metrics (``extremes``: y_max, y_min, P1_max, P1_min,
-    P2_max, P2_min over the valid samples) and the member's parameters."""
+def run_record(row: tuple, params, margins: DesignMargins) -> RunRecord:
+    """The record of one run from its batch row (``_rows``: status, MAE, n_valid, extremes (y_max,
+    y_min, P1_max, P1_min, P2_max, P2_min over the valid samples), max |i|, stroke margin [m],
+    pressure margin [Pa]) and the member's parameters. The margins are held when every extreme is
+    within ``margins.pressure_bounds``/``stroke_limit`` of the member and max |i| within the limit."""
+    status, mae_mm, n_valid, extremes, i_absmax, stroke_m, pressure_pa = row
+    i_absmax = None if i_absmax is None else float(i_absmax)
     if status in ("invalid", "diverged"):
         return RunRecord(status, mae_mm, n_valid, i_absmax, None, None, False)
-    y_max, y_min, p1_max, p1_min, p2_max, p2_min = (float(v) for v in extremes)
-    y_abs = max(abs(y_max), abs(y_min))
+    y_max, y_min, p1_max, p1_min, p2_max, p2_min = extremes
     lo, hi = margins.pressure_bounds(params)
-    span = params.Ps - params.Pr
-    pm = min(p1_min - params.Pr, params.Ps - p1_max, p2_min - params.Pr, params.Ps - p2_max) / span
     held = (lo <= p1_min and p1_max <= hi and lo <= p2_min and p2_max <= hi
-            and y_abs <= margins.stroke_limit(params)
+            and max(y_max, -y_min) <= margins.stroke_limit(params)
             and (margins.current_limit is None or (i_absmax is not None and i_absmax <= margins.current_limit)))
-    return RunRecord(status, mae_mm, n_valid, i_absmax, 1e3 * (params.stroke - y_abs), pm, status == "ok" and held)
+    return RunRecord(status, mae_mm, n_valid, i_absmax, 1e3 * stroke_m, pressure_pa / (params.Ps - params.Pr),
+                     status == "ok" and held)
 
 
 # --------------------------------------------------------------------------- evaluation
-def batch_reports_current() -> bool:
-    """True if ``ehss_sym.batch.BatchResult`` carries max |i| per run (``i_absmax``)."""
-    return "i_absmax" in getattr(ebatch.BatchResult, "__dataclass_fields__", {})
+def plant_input_ok(scenario: Scenario, uset: UncertaintySet) -> bool:
+    """True if every field of ``uset`` is a runtime input of the ``param_input`` kernel (plant
+    parameters, ``reduced_b0``, ``fb_amplitude``, ``fb_frequency``): then one kernel serves every
+    member. Checked field by field: moving it must leave ``fastpath.structural_scenario`` unchanged."""
+    base = structural_scenario(scenario)
+    return all(structural_scenario(member(scenario, {name: hi})) == base for name, _, hi in uset.ranges)
 
 
-def evaluate_members(controller: str, G: np.ndarray, members: list[Scenario], mode: str,
-                     substeps: int) -> list[list[tuple]]:
-    """Raw results [member][gain set] = (status, mae_mm, n_valid, extremes (6,), i_absmax or None).
+def _rows(r, idx) -> list[tuple]:
+    """(status, mae_mm, n_valid, extremes, i_absmax, stroke_margin_m, pressure_margin_pa) of runs idx."""
+    return [(r.status[j], r.mae_mm[j], int(r.n_valid[j]), tuple(float(v) for v in r.extremes[j]), r.i_absmax[j],
+             r.stroke_margin_m[j], r.pressure_margin_pa[j]) for j in idx]
 
-    FALLBACK until ``batch_metrics(..., plants=[...])`` (one kernel with the plant parameters as
-    a runtime input) is on this branch: ``batch_metrics`` per member in CasADi's virtual machine
-    (``compiled=False``: a C compile per plant costs ~0.6 s, the VM run ~0.04 s for 5 s), serially
-    (the parallelism is the executor's, over chunks of members).
+
+def evaluate_members(controller: str, G: np.ndarray, members: list[Scenario], mode: str, substeps: int,
+                     scenario: Scenario | None = None, executor=None) -> list[list[tuple]]:
+    """Raw results [member][gain set] (``_rows``) of every gain row of G on every member.
+
+    With ``scenario`` (the nominal: every member differs from it only in runtime inputs of the
+    kernel, ``plant_input_ok``): ONE ``batch_metrics(..., plants=...)`` call, the compiled
+    ``param_input`` kernel over (gain set, member) pairs, its chunks mapped by ``executor``.
+    Without: ``batch_metrics`` per member in CasADi's virtual machine (``compiled=False``: a C
+    compile per plant would cost ~0.6 s, a VM run ~0.04 s for 5 s), serially; the caller maps
+    chunks of members over the executor (``_task``).
     """
+    ns = len(G)
+    if scenario is not None:
+        rows = np.repeat(G, len(members), axis=0)           # gain-set major: row s*n + k
+        r = ebatch.batch_metrics(scenario, controller, rows, mode=mode, substeps=substeps,
+                                 plants=list(members) * ns, executor=executor)
+        n = len(members)
+        return [_rows(r, [s * n + k for s in range(ns)]) for k in range(n)]
     out = []
     for sc in members:
         r = ebatch.batch_metrics(sc, controller, G, mode=mode, substeps=substeps, threads=1, compiled=False)
-        cur = getattr(r, "i_absmax", None)
-        out.append([(r.status[j], r.mae_mm[j], int(r.n_valid[j]), tuple(float(v) for v in r.extremes[j]),
-                     None if cur is None or cur[j] is None else float(cur[j])) for j in range(len(r))])
+        out.append(_rows(r, range(ns)))
     return out
 
 
 def _task(item) -> list[list[tuple]]:
-    """Executor task: one chunk of members for one controller's gain sets."""
+    """Executor task of the per-member path: one chunk of members for one controller's gain sets."""
     controller, G, members, mode, substeps = item
     return evaluate_members(controller, G, members, mode, substeps)
 
@@ -270,9 +293,6 @@ def prepare(args) -> dict:
         raise InputError(f"--gains {args.gains!r}: settings.substeps must be an integer >= 1, got {substeps!r}")
     for ctrl in {s["controller"] for s in sets}:
         loop_config(scenario, ctrl, mode, "rk", substeps)
-    if uset.margins.current_limit is not None and not batch_reports_current():
-        raise InputError(f"uncertainty set {uset.name!r} has a current limit, but this build's batch path does "
-                         "not report max |i| (drop current_limit or update ehss_sym.batch)")
     if not os.path.isdir(args.out):
         raise InputError(f"--out {args.out!r} is not an existing directory")
     if not os.access(args.out, os.W_OK | os.X_OK):
@@ -289,32 +309,34 @@ def monte_carlo(scenario: Scenario, uset: UncertaintySet, sets: list[dict], samp
                 mode: str = "sampled", substeps: int = DEFAULT_SUBSTEPS, executor=None, log=None):
     """(values n x k, {(controller, label): [RunRecord per sample]}) for every gain set.
 
-    The plants are ``draws(uset, samples, seed)`` around ``scenario``; each controller's gain sets
-    run together on each chunk of ``CHUNK`` plants.
+    The plants are ``draws(uset, samples, seed)`` around ``scenario``. Each controller's gain sets
+    run on blocks of ``BLOCK`` plants (progress after each): through the ``param_input`` kernel when
+    ``plant_input_ok``, else per member in chunks of ``CHUNK`` (``evaluate_members``). Every run is
+    computed alone, so neither the blocks nor the executor change a number.
     """
     executor = executor or get_executor(1)
     values = draws(uset, samples, seed)
     members = [member(scenario, uset.values(row)) for row in values]
+    shared = plant_input_ok(scenario, uset)
     records: dict[tuple[str, str], list[RunRecord]] = {}
-    chunks = [members[a:a + CHUNK] for a in range(0, samples, CHUNK)]
     for ctrl in CONTROLLERS:
         mine = [s for s in sets if s["controller"] == ctrl]
         if not mine:
             continue
         G = np.array([gains_vector(make_gains(ctrl, s["gains"])) for s in mine], float)
         done = []
-        block = max(1, 4 * executor.workers)
-        for b in range(0, len(chunks), block):
-            items = [(ctrl, G, c, mode, substeps) for c in chunks[b:b + block]]
-            for part in executor.map(_task, items):
-                done.extend(part)
+        for a in range(0, samples, BLOCK):
+            block = members[a:a + BLOCK]
+            if shared:
+                done.extend(evaluate_members(ctrl, G, block, mode, substeps, scenario, executor))
+            else:
+                items = [(ctrl, G, block[c:c + CHUNK], mode, substeps) for c in range(0, len(block), CHUNK)]
+                for part in executor.map(_task, items):
+                    done.extend(part)
             if log is not None:
-                n_done = min(samples, (b + block) * CHUNK)
-                log(f"[{ctrl}] {n_done}/{samples} plants x {len(mine)} gain set{'s' * (len(mine) > 1)}")
+                log(f"[{ctrl}] {len(done)}/{samples} plants x {len(mine)} gain set{'s' * (len(mine) > 1)}")
         for j, s in enumerate(mine):
-            records[(ctrl, s["label"])] = [
-                run_record(*row[j], m.params, uset.margins)
-                for row, m in zip(done, members)]
+            records[(ctrl, s["label"])] = [run_record(row[j], m.params, uset.margins) for row, m in zip(done, members)]
     return values, records
 
 
