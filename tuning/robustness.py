@@ -405,8 +405,8 @@ def _f(x, fmt=".4g") -> str:
 
 def verdict(e: dict) -> str:
     """One plain sentence on a gain set's robustness."""
-    head = (f"`{e['controller']} {e['label']}`: {e['ok']} of {e['samples']} plants ok "
-            f"(fraction_ok {e['fraction_ok']:.3f}, MAE p95 {_f(e['mae_mm_p95'])} mm)")
+    p95 = "no run finished the horizon" if e["mae_mm_p95"] is None else f"MAE p95 {e['mae_mm_p95']:.4g} mm"
+    head = f"`{e['controller']} {e['label']}`: {e['ok']} of {e['samples']} plants ok (fraction_ok {e['fraction_ok']:.3f}, {p95})"
     c = e["counts"]
     fails = ", ".join(f"{c[s]} {s}" for s in ("left_domain", "invalid", "diverged") if c[s])
     if e["margins_violated"]:
