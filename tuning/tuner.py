@@ -37,7 +37,7 @@ TRUST_RTOL = 1e-4
 LONG_FACTOR = 2.0
 """The winner is re-simulated over this many tuning horizons and must stay inside the margins."""
 MAX_ROUNDS = 8
-"""Scenario-exchange rounds of robust tuning."""
+"""Scenario-exchange rounds of robust tuning (each a local phase of at most ``max_iter`` iterations)."""
 NEW_PER_ROUND = 3
 """Members added to the active set per exchange round (the worst ones first)."""
 
@@ -211,7 +211,7 @@ def _refine(problem, g: GlobalRun, members, margins, max_iter, objective, compil
     total = 0
     lr = None
     for rnd in range(MAX_ROUNDS):
-        lr = local_solve(problem, u, active, max(1, max_iter - total), kind)
+        lr = local_solve(problem, u, active, max_iter, kind)
         total += lr.iterations
         u = lr.u
         gains = space.gains(u)
@@ -227,7 +227,7 @@ def _refine(problem, g: GlobalRun, members, margins, max_iter, objective, compil
         say(f"[{label} {ctrl}] run {g.run + 1} exchange round {rnd + 1}: {len(active)} active members, "
             f"{lr.certificate.reason} (KKT {lr.certificate.optimality:.2e}), worst exact MAE "
             f"{_f(maes[worst])} mm, {sum(inside)}/{len(members)} members inside the margins")
-        if not new or total >= max_iter:
+        if not new:
             break
         active += new
     cert = lr.certificate
