@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from tuning.globalsearch import global_run
-from tuning.local import KKT_TOL, certificate, local_solve
+from tuning.local import BACKOFF, KKT_TOL, certificate, local_solve
 from tuning.problem import Values
 
 
@@ -23,6 +23,7 @@ from tuning.problem import Values
 class _Space:
     n: int
     free: tuple
+    controller: str = "test"
 
     def gains(self, u):
         return list(u)
@@ -57,12 +58,13 @@ class QuadraticProblem:
 
 
 def test_constrained_quadratic_reaches_the_hand_solved_kkt_point_and_is_certified():
-    """min 50|u - (0.8, 0.6)|^2 s.t. u0 + u1 <= 1: by hand, u* = (0.6, 0.4), lambda = 20 (grad J = -20 (1, 1))."""
+    """min 50|u - (0.8, 0.6)|^2 s.t. u0 + u1 <= 1 - BACKOFF (the solved form): by hand, u* = (0.6, 0.4) - BACKOFF/2,
+    lambda = 20 + 50 BACKOFF (grad J = -lambda (1, 1))."""
     prob = QuadraticProblem([(0.8, 0.6)], 1.0)
     res = local_solve(prob, [0.1, 0.1], [0], max_iter=100)
     assert res.certificate.converged, res.certificate
     assert res.certificate.reason == "converged"
-    np.testing.assert_allclose(res.u, [0.6, 0.4], atol=1e-5)
+    np.testing.assert_allclose(res.u, np.array([0.6, 0.4]) - BACKOFF / 2, atol=1e-7)
     assert res.certificate.optimality <= KKT_TOL
     assert res.iterations <= 100
 
@@ -70,10 +72,10 @@ def test_constrained_quadratic_reaches_the_hand_solved_kkt_point_and_is_certifie
 def test_a_point_perturbed_from_the_optimum_is_not_converged():
     """0.01 along the constraint from u*: the tangential gradient 50*2*0.01*sqrt(2)/101 >> KKT_TOL."""
     prob = QuadraticProblem([(0.8, 0.6)], 1.0)
-    cert = certificate(prob, np.array([0.61, 0.39]), [0])
+    cert = certificate(prob, np.array([0.61, 0.39]) - BACKOFF / 2, [0])
     assert not cert.converged
     assert cert.reason == "kkt residual above tolerance"
-    assert cert.optimality > 100 * KKT_TOL
+    assert cert.optimality > 10 * KKT_TOL
     infeasible = certificate(prob, np.array([0.61, 0.41]), [0])
     assert not infeasible.converged and infeasible.reason == "infeasible"
 

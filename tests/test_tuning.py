@@ -20,11 +20,23 @@ from ehss_sym.scenario import Scenario
 from ehss_sym.simulation import loop_config, resolve_scenario
 from tuning import optimize
 from tuning.limits import stroke_bound_closed_form, stroke_bound_samples
-from tuning.objective import TuningProblem
-from tuning.search import Start, multistart
+from ehss_sym.margins import DesignMargins
+from tuning.local import KKT_TOL
+from tuning.problem import DesignProblem
+from tuning.space import SearchSpace
 
-SHORT = ["--horizon", "0.5", "--starts", "2", "--max-iter", "15", "--no-compile", "--quiet"]
+SHORT = ["--horizon", "1", "--runs", "2", "--evals", "150", "--max-iter", "150", "--sets", "tuned", "--quiet"]
 FILES = ("tuned_gains.json", "tuned_gains.csv", "tuned_gains.md", "tuned_gains.tex")
+WALL_KEYS = ("wall_s", "wall_time_s")
+
+
+def _strip_walls(obj):
+    """The report without its wall times (the only entries allowed to differ between equal runs)."""
+    if isinstance(obj, dict):
+        return {k: _strip_walls(v) for k, v in obj.items() if k not in WALL_KEYS}
+    if isinstance(obj, list):
+        return [_strip_walls(v) for v in obj]
+    return obj
 
 
 @pytest.fixture(scope="module")
@@ -43,42 +55,88 @@ def test_short_pd_tuning_lowers_the_exact_mae_inside_the_domain(pd_run):
     _, report = pd_run
     paper, tuned = _set(report, "pd", "paper"), _set(report, "pd", "tuned")
     settings = report["settings"]
-    exact = simulate(Scenario(horizon=0.5), "pd", tuned["gains"], integrator=settings["integrator"],
-                     substeps=settings["substeps"])
+    exact = simulate(Scenario(horizon=1.0), "pd", tuned["gains"], integrator="rk", substeps=settings["substeps"])
     assert exact.status == "ok"
     assert exact.metrics.mae_mm == pytest.approx(tuned["mae_mm"], rel=1e-12)
-    assert exact.metrics.mae_mm < 0.7 * simulate(Scenario(horizon=0.5), "pd", integrator="rk").metrics.mae_mm
+    assert exact.metrics.mae_mm < 0.7 * simulate(Scenario(horizon=1.0), "pd", integrator="rk").metrics.mae_mm
     assert tuned["mae_mm"] < paper["mae_mm"]
     assert tuned["check"]["passed"] and tuned["check"]["rel_diff"] <= 1e-4
+    assert tuned["check"]["long_horizon_s"] == pytest.approx(2.0) and tuned["check"]["long_status"] == "ok"
+
+
+def test_the_winner_is_certified_and_no_feasible_neighbour_is_better(pd_run):
+    """The certificate says converged; independently, the exact surrogate at every feasible point of a small
+    stencil around the winner (in log-gains) is not lower than the winner's to first order."""
+    _, report = pd_run
+    tuned = _set(report, "pd", "tuned")
+    cert = tuned["certificate"]
+    assert cert["converged"] and cert["optimality"] <= cert["tolerance"] == KKT_TOL
+    assert set(cert) == {"converged", "optimality", "tolerance", "method", "iterations"}
+    assert cert["iterations"] <= 150
+    sc = Scenario(horizon=1.0)
+    cfg = loop_config(sc, "pd", "sampled", "rk", report["settings"]["substeps"])
+    space = SearchSpace.build("pd", ("Kp", "Kd"), [2.0, 0.06])
+    prob = DesignProblem(space, cfg, (sc,), DesignMargins())
+    u0 = space.unit([tuned["gains"]["Kp"], tuned["gains"]["Kd"]])
+    J0 = float(prob.member_values(u0).J[0])
+    h = 2e-4
+    for du in ([h, 0], [-h, 0], [0, h], [0, -h], [h, h], [-h, -h], [h, -h], [-h, h]):
+        v = prob.member_values(u0 + np.array(du))
+        if np.max(v.c) <= 0:
+            assert v.J[0] >= J0 - 1e-6 * J0, (du, v.J[0], J0)
 
 
 def test_same_seed_gives_identical_gains_and_tables(pd_run, tmp_path):
-    """A second run with the same inputs and seed writes byte-identical tables and the same gains."""
+    """A second run with the same inputs and seed writes byte-identical tables and the same report."""
     first, report = pd_run
-    assert optimize.main(["--controller", "pd", "--out", str(tmp_path)] + SHORT) == 0
+    assert optimize.main(["--controller", "pd", "--out", str(tmp_path), "--workers", "1"] + SHORT) == 0
     for name in ("tuned_gains.csv", "tuned_gains.md", "tuned_gains.tex"):
         assert (tmp_path / name).read_text() == (first / name).read_text(), name
     again = json.loads((tmp_path / "tuned_gains.json").read_text())
-    assert [s["gains"] for s in again["gain_sets"]] == [s["gains"] for s in report["gain_sets"]]
+    assert _strip_walls(again) == _strip_walls(report)
+
+
+@pytest.mark.slow
+def test_tables_do_not_depend_on_blas_threads_or_workers(pd_run, tmp_path):
+    """Issue 11 item 4: the same run in a subprocess with 1 BLAS thread and 2 workers, and with 2 BLAS
+    threads and 1 worker, writes the same tables byte for byte as the in-process run."""
+    import subprocess
+    import sys
+
+    first, report = pd_run
+    for threads, workers in (("1", "2"), ("2", "1")):
+        out = tmp_path / f"t{threads}w{workers}"
+        out.mkdir()
+        env = dict(os.environ, OPENBLAS_NUM_THREADS=threads, OMP_NUM_THREADS=threads, MKL_NUM_THREADS=threads)
+        proc = subprocess.run([sys.executable, "-m", "tuning.optimize", "--controller", "pd", "--out", str(out),
+                               "--workers", workers] + SHORT, env=env, capture_output=True, text=True, timeout=600)
+        assert proc.returncode == 0, proc.stderr
+        for name in ("tuned_gains.csv", "tuned_gains.md", "tuned_gains.tex"):
+            assert (out / name).read_bytes() == (first / name).read_bytes(), (threads, workers, name)
+        again = json.loads((out / "tuned_gains.json").read_text())
+        assert _strip_walls(again) == _strip_walls(report)
 
 
 def test_report_has_the_required_fields(pd_run):
-    """tuned_gains.json carries every field the issue lists, for paper and tuned sets."""
+    """tuned_gains.json carries every field the issues list, for paper and tuned sets."""
     out, report = pd_run
     for name in FILES:
         assert (out / name).is_file()
     for s in report["gain_sets"]:
         for key in ("controller", "label", "gains", "mae_mm", "steady_mae_mm", "lag_ms", "status",
-                    "spectral_radius"):
+                    "spectral_radius", "margins", "design_margins"):
             assert key in s
         assert set(s["gains"]) == set(GAIN_NAMES[s["controller"]])
     tuned = _set(report, "pd", "tuned")
-    for key in ("start", "solver_status", "iterations"):
+    for key in ("certificate", "termination", "agreement", "check", "free", "ks_gap"):
         assert key in tuned
-    for key in ("scenario", "mode", "integrator", "horizon_s", "starts", "seed"):
+    assert tuned["agreement"]["runs"] == 2 and 1 <= tuned["agreement"]["within_0.5%"] <= 2
+    for key in ("scenario", "mode", "integrator", "horizon_s", "runs", "seed", "sets"):
         assert key in report["settings"]
     assert "versions" in report and "wall_time_s" in report
-    assert len(report["starts"]["pd"]) == 2
+    search = report["searches"]["pd/tuned"]
+    assert len(search["global_runs"]) == 2 and all(g["stop"] for g in search["global_runs"])
+    assert all(a["certificate"]["reason"] for a in search["answers"])
 
 
 def test_resimulating_the_tables_gains_with_the_command_reproduces_the_mae(pd_run, tmp_path, capsys):
@@ -87,28 +145,38 @@ def test_resimulating_the_tables_gains_with_the_command_reproduces_the_mae(pd_ru
     tuned = _set(report, "pd", "tuned")
     gains = ",".join(f"{k}={v!r}" for k, v in tuned["gains"].items())
     path = tmp_path / "r.json"
-    assert sim_cli.main(["--controller", "pd", "--gains", gains, "--horizon", "0.5", "--json", str(path),
-                         "--integrator", report["settings"]["integrator"],
-                         "--substeps", str(report["settings"]["substeps"]), "--quiet"]) == 0
+    assert sim_cli.main(["--controller", "pd", "--gains", gains, "--horizon", "1", "--json", str(path),
+                         "--integrator", "rk", "--substeps", str(report["settings"]["substeps"]), "--quiet"]) == 0
     assert json.loads(path.read_text())["mae_mm"] == pytest.approx(tuned["mae_mm"], rel=1e-9)
 
 
-def test_a_start_that_leaves_the_domain_does_not_crash_and_is_not_the_answer():
-    """Table II ends 'invalid' at 0.162 s; from there the search must not crash nor return it."""
-    sc = resolve_scenario("paper", 0.3)
-    assert simulate(sc, "adrc").status == "invalid"
-    cfg = loop_config(sc, "adrc", "sampled", "rk", 4, 1e-8, 1e-10)
-    paper = gains_vector(default_gains("adrc"))
-    free = tuple(n for n in GAIN_NAMES["adrc"] if n != "b0")
-    problem = TuningProblem(sc, cfg, free, tuple(paper), compiled=False)
-    feasible_start = Start("w_o=100 w_c=2", [1.0, 1e6, 2000.0, 300.0, 3e4, 1e6, 4.0, 4.0])
-    result = multistart(problem, [Start("paper", paper), feasible_start], 10, log=lambda m: None)
-    rec_paper = result.records[0]
-    assert rec_paper.start_status == "invalid"
-    if not rec_paper.feasible:
-        assert result.best is not rec_paper
-    if result.best is not None:
-        assert simulate(sc, "adrc", dict(zip(GAIN_NAMES["adrc"], result.best.gains))).status == "ok"
+def test_robust_set_holds_its_margins_on_every_member_and_costs_mae(tmp_path):
+    """The robust PD of a 0.3 s run: every member of its check set, re-simulated by plain simulate for
+    the worst ones, stays 'ok' inside the practical margins; its worst case is not below its nominal MAE."""
+    out = tmp_path / "r"
+    out.mkdir()
+    argv = ["--controller", "pd", "--horizon", "0.3", "--runs", "1", "--evals", "150", "--max-iter", "60",
+            "--sets", "robust", "--out", str(out), "--quiet"]
+    assert optimize.main(argv) == 0
+    report = json.loads((out / "tuned_gains.json").read_text())
+    rob = _set(report, "pd", "robust")
+    assert rob["worst_mae_mm"] >= rob["mae_mm"]
+    assert rob["certificate"]["converged"]
+    from tuning.uncertainty import corners, load_uncertainty, sample
+    sc = Scenario(horizon=0.3)
+    uset = load_uncertainty("practical")
+    members = corners(sc, uset) + sample(sc, uset, optimize.ROBUST_SAMPLES, 0)
+    m = uset.margins
+    worst = []
+    for member in members:
+        r = simulate(member, "pd", rob["gains"], integrator="rk", substeps=report["settings"]["substeps"])
+        assert r.status == "ok"
+        par = member.params
+        lo, hi = m.pressure_bounds(par)
+        assert np.max(np.abs(r.y)) <= m.stroke_limit(par)
+        assert lo <= np.min(r.P1) and np.max(r.P1) <= hi and lo <= np.min(r.P2) and np.max(r.P2) <= hi
+        worst.append(r.metrics.mae_mm)
+    assert max(worst) == pytest.approx(rob["worst_mae_mm"], rel=1e-9)
 
 
 def test_stroke_bound_matches_quadrature():
@@ -126,6 +194,17 @@ def test_stroke_bound_matches_quadrature():
 @pytest.mark.parametrize("argv, word", [
     (["--free", "bogus"], "bogus"),
     (["--starts", "0"], "--starts"),
+    (["--runs", "0"], "--runs"),
+    (["--seed", "-1"], "--seed"),
+    (["--bounds", "Kp=5:1"], "--bounds"),
+    (["--bounds", "Zz=1:2"], "--bounds"),
+    (["--sets", "best"], "--sets"),
+    (["--pressure-margin", "0.7"], "--pressure-margin"),
+    (["--stroke-margin", "-1"], "--stroke-margin"),
+    (["--stroke-margin", "700"], "stroke"),
+    (["--current-limit", "0"], "--current-limit"),
+    (["--robust", "nope.toml"], "nope"),
+    (["--substeps", "100000"], "--substeps"),
     (["--max-iter", "-1"], "--max-iter"),
     (["--horizon", "0.0015"], "whole number"),
     (["--horizon", "nan"], "--horizon"),
@@ -162,7 +241,7 @@ def test_interrupted_run_leaves_previous_files(tmp_path, monkeypatch, capsys):
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(optimize, "multistart", interrupted)
+    monkeypatch.setattr(optimize, "tune", interrupted)
     assert optimize.main(["--controller", "pd", "--out", str(tmp_path)] + SHORT) == 130
     for name in FILES:
         assert (tmp_path / name).read_text() == f"previous {name}\n"
@@ -185,7 +264,7 @@ def test_failed_write_leaves_previous_files(tmp_path, monkeypatch):
 def test_tuned_mae_never_below_the_stroke_bound(pd_run):
     """SPEC 2: a tuned MAE below the stroke bound would be a bug; the report checks it."""
     _, report = pd_run
-    sc = Scenario(horizon=0.5)
+    sc = Scenario(horizon=1.0)
     bound = 1e3 * stroke_bound_samples(sc)
     assert _set(report, "pd", "tuned")["mae_mm"] >= bound
     assert not any("below the stroke bound" in f for f in report["flags"])

@@ -23,15 +23,23 @@ import scipy.optimize as so
 
 from .problem import DesignProblem, Values
 
-BACKOFF = 1e-6
-"""Every constraint is solved as c + BACKOFF <= 0 (normalised): a winner never rides a bound to the
-solver's tolerance, so its exact re-simulation lies strictly inside (the issue's 'back off')."""
-KKT_TOL = 1e-5
-"""Relative KKT residual of a converged answer. In unit-box coordinates: moving any gain by 1 % of
-its log-box changes the surrogate by less than 1e-7 of its value to first order, far below the
-0.5 % agreement asked of independent runs and the 1e-4 integrator check of the winner."""
-FEAS_TOL = 1e-7
-"""Largest normalised constraint value of a converged answer (BACKOFF is 10x inside it)."""
+BACKOFF = 1e-4
+"""Every constraint is solved as c + BACKOFF <= 0 (normalised: 195 Pa of pressure, 0.065 mm of stroke,
+1e-4 of a current limit), the issue's 'back off into the interior'. The tuned loops' best points lie
+at a fold of the dynamics (P1 reaches Pr with an unbounded slope, one step further the piston hits
+the stroke): with 1e-6 the solution sat about 1e-12 from that cliff in log-gains and SLSQP's steps
+fell over it (PD stopped at its iteration limit in 3 of 4 runs); at 1e-4 it stays 1e-8 away, and the
+objective gives up about 1e-3 mm."""
+KKT_TOL = 1e-4
+"""Relative KKT residual of a converged answer. In unit-box coordinates: moving any gain by 1 % of its
+log-box changes the surrogate by less than 1e-6 of its value to first order, far below the 0.5 %
+agreement asked of independent runs and the 1e-4 integrator check of the winner. Tighter is not
+reachable reliably: the discretised loop is only piecewise smooth (the valve switches radicands when a
+held current changes sign, R3), so the exact gradient jumps between neighbouring points; SLSQP's
+answers on the paper scenario end between 1e-10 and 3e-5."""
+FEAS_TOL = 1e-6
+"""Largest value of a solved constraint c + BACKOFF of a converged answer (normalised): SLSQP meets its
+constraints to about 1e-7 here, and 1e-6 keeps every answer 99 % of BACKOFF inside the true bound."""
 ACTIVE_TOL = 1e-4
 """A constraint (or bound, or epigraph row) within this of its limit enters the KKT system."""
 TRUST0 = 0.02
@@ -47,7 +55,7 @@ class Certificate:
     """Relative KKT residual (module docstring)."""
     tolerance: float
     feasibility: float
-    """Largest normalised constraint value (<= 0 feasible)."""
+    """Largest solved constraint value c + BACKOFF (normalised; <= FEAS_TOL feasible)."""
     active: list[str]
     method: str
     iterations: int
@@ -131,9 +139,8 @@ def _objective_value(v: Values, kind: str) -> float:
 
 
 def _merit(v: Values, kind: str) -> tuple[float, float]:
-    """(violation, objective): a point with every c <= -BACKOFF/2 counts as feasible (SLSQP meets its
-    constraints c + BACKOFF <= 0 to about 1e-10, far inside BACKOFF/2)."""
-    return max(0.0, float(np.max(v.c)) + BACKOFF / 2), _objective_value(v, kind)
+    """(violation, objective) of the solved problem; c + BACKOFF <= FEAS_TOL counts as feasible."""
+    return max(0.0, float(np.max(v.c)) + BACKOFF - FEAS_TOL), _objective_value(v, kind)
 
 
 @dataclass
@@ -178,16 +185,12 @@ def local_solve(problem: DesignProblem, u0, members=(0,), max_iter: int = 150, k
             if at_edge:
                 delta = min(2 * delta, 0.5)
                 continue
-            if res.success:
-                cert = certificate(problem, u, members, total, trust=(lo, hi), kind=kind)
-                if cert.converged:
-                    return LocalResult(u, v, total, memo.count, message, cert)
         else:
-            if res.success and merit[0] == 0.0:
-                cert = certificate(problem, u, members, total, trust=(lo, hi), kind=kind)
-                if cert.converged:
-                    return LocalResult(u, v, total, memo.count, message, cert)
             delta /= 4
+        if merit[0] == 0.0:  # SLSQP's own verdict (success, or a failed line search) is not the test
+            cert = certificate(problem, u, members, total, trust=(lo, hi) if better else None, kind=kind)
+            if cert.converged:
+                return LocalResult(u, v, total, memo.count, message, cert)
     cert = certificate(problem, u, members, total, kind=kind)
     if not cert.converged and total >= max_iter and cert.reason == "kkt residual above tolerance":
         cert.reason = "iteration limit"
@@ -214,7 +217,7 @@ def certificate(problem: DesignProblem, u, members=(0,), iterations: int = 0, tr
 
     for mi, m in enumerate(members):
         for r, q in enumerate(names):
-            c = float(v.c[mi, r])
+            c = float(v.c[mi, r]) + BACKOFF
             if c >= -ACTIVE_TOL:
                 g = v.dc[mi, r]
                 rows.append(np.append(g, 0.0) if epigraph else g)
@@ -241,7 +244,7 @@ def certificate(problem: DesignProblem, u, members=(0,), iterations: int = 0, tr
     else:
         lam, resid, comp = np.zeros(0), grad, 0.0
     opt = float(max(np.max(np.abs(resid[:n] if not epigraph else resid)) / scale, comp))
-    feas = float(np.max(v.c))
+    feas = float(np.max(v.c)) + BACKOFF
     active = [labels[i] for i in range(len(lam)) if lam[i] > 0]
     trust_active = False
     if trust is not None:

@@ -1,7 +1,8 @@
 """One gain set, tuned: global phase, local phase, certificate, exact checks, and the winner.
 
 ``tune`` runs ``runs`` independent global runs (``tuning.globalsearch``), refines each one's best
-point with the certified local phase (``tuning.local``), re-simulates every answer exactly (the
+point with the certified local phase (``tuning.local``; two thirds of ``max_iter``, and if no answer
+is certified the best one is polished with the rest, so no answer exceeds ``max_iter``), re-simulates every answer exactly (the
 ``metrics`` kernel: exact MAE, status, margins) and picks the winner: the lowest exact MAE among
 the answers that are certified ``converged``, inside the margins and pass the trust checks (the
 other integrator at tight tolerance; a horizon twice as long). It also counts how many
@@ -138,7 +139,16 @@ def trust_check(cfg, scenario, gains, mae_mm: float, margins: DesignMargins) -> 
             "long_mae_mm": rl.metrics.mae_mm, "passed": bool(passed)}
 
 
-def tune(label: str, space: SearchSpace, cfg, members, margins: DesignMargins, *, runs: int, seed: int,
+def tune(*args, **kwargs) -> "TuneResult":
+    """Tune one gain set (see ``_tune``), with BLAS held to one thread: SciPy's SLSQP calls BLAS, whose
+    rounding depends on its thread count (measured: other gains with OPENBLAS_NUM_THREADS=1 and 2)."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1):
+        return _tune(*args, **kwargs)
+
+
+def _tune(label: str, space: SearchSpace, cfg, members, margins: DesignMargins, *, runs: int, seed: int,
          max_evals: int, max_iter: int, objective: str = "single", global_members=None, compiled: bool = True,
          executor=None, ks_rho: float = KS_RHO, x0=None, log=None) -> TuneResult:
     """Tune one gain set (module docstring). ``members[0]`` is the nominal plant."""
@@ -154,7 +164,10 @@ def tune(label: str, space: SearchSpace, cfg, members, margins: DesignMargins, *
     for r in range(runs):
         def glog(gen, f, _r=r):
             say(f"[{label} {ctrl}] global run {_r + 1}/{runs} generation {gen}: best fitness {f:.4f} mm")
-        g = global_run(ev, r, seed, max_evals, x0=x0 if r == 0 else None, log=glog)
+        if robust:
+            g = _robust_global(space, cfg, members, margins, r, seed, max_evals, compiled, executor, glog)
+        else:
+            g = global_run(ev, r, seed, max_evals, x0=x0 if r == 0 else None, log=glog)
         granted.append(g)
         say(f"[{label} {ctrl}] global run {r + 1}/{runs}: {g.generations} generations, {g.evaluations} runs, "
             f"best {g.best_fitness:.4f} mm ({'feasible' if g.feasible else 'infeasible'}), CMA-ES stop: {g.stop}")
@@ -162,17 +175,21 @@ def tune(label: str, space: SearchSpace, cfg, members, margins: DesignMargins, *
     starts = [g for g in granted if g.feasible]
     if robust:  # the exchange is costly: refine the two best distinct global answers
         starts = sorted(starts, key=lambda g: g.best_fitness)[:2]
+    first = max_iter if robust else max(1, (2 * max_iter) // 3)
     for g in starts:
-        a = _refine(problem, g, members, margins, max_iter, objective, compiled, executor, say, label)
+        a = _refine(problem, g, members, margins, first, objective, compiled, executor, say, label)
         answers.append(a)
     if not robust and answers and not any(a.inside and a.certificate.converged for a in answers):
         inside = sorted((a for a in answers if a.inside), key=lambda a: a.score)
-        if inside:  # polish: one more local phase from the best answer, with a fresh budget
+        left = max_iter - inside[0].iterations if inside else 0
+        if left > 0:  # polish the best answer with what is left of its iteration budget
             a0 = inside[0]
             g = GlobalRun(a0.run, -1, space.unit(a0.gains), a0.score, 0, 0, "polish")
-            a = _refine(problem, g, members, margins, max_iter, objective, compiled, executor, say, label + " polish")
+            a = _refine(problem, g, members, margins, left, objective, compiled, executor, say, label + " polish")
             if a.score <= a0.score * (1 + 1e-9):
                 a.run = a0.run
+                a.iterations += a0.iterations
+                a.certificate.iterations = a.iterations
                 answers[answers.index(a0)] = a
     flags = []
     best = None
@@ -192,6 +209,27 @@ def tune(label: str, space: SearchSpace, cfg, members, margins: DesignMargins, *
     return TuneResult(label, ctrl, space, margins, best, answers, granted, agree, flags, time.perf_counter() - t0)
 
 
+GLOBAL_STRESS = 8
+"""Members of the robust global phase besides the nominal plant: the worst ones for its first stage."""
+
+
+def _robust_global(space, cfg, members, margins, r, seed, max_evals, compiled, executor, glog) -> GlobalRun:
+    """Robust global run: half the budget on the nominal plant with the set's margins; then the
+    GLOBAL_STRESS members of the check set on which that answer fares worst join, and CMA-ES goes on
+    from it over all of them (worst member's fitness) with the other half."""
+    ev0 = Evaluator(space, cfg, members[:1], margins, compiled, executor)
+    g0 = global_run(ev0, r, seed, max(1, max_evals // 2), log=glog)
+    _, _, _, res = exact_members(space, cfg, members, space.gains(g0.best_u), margins, compiled, executor)
+    fit = [fitness_of(res, k, members[k], margins) for k in range(len(members))]
+    stress = sorted(range(1, len(members)), key=lambda k: (-fit[k], k))[:GLOBAL_STRESS]
+    ev = Evaluator(space, cfg, (members[0],) + tuple(members[k] for k in stress), margins, compiled, executor)
+    g = global_run(ev, r, seed, max(1, max_evals // 2), x0=g0.best_u, log=glog, screen=64)
+    g.stress = [0] + list(stress)
+    g.evaluations += g0.evaluations
+    g.stop = f"nominal stage: {g0.stop}; stress stage: {g.stop}"
+    return g
+
+
 def _refine(problem, g: GlobalRun, members, margins, max_iter, objective, compiled, executor, say, label) -> Answer:
     """Local phase from one global answer; with several members, scenario exchange (module docstring)."""
     space, cfg = problem.space, problem.cfg
@@ -207,7 +245,9 @@ def _refine(problem, g: GlobalRun, members, margins, max_iter, objective, compil
         return Answer(g.run, gains, lr.certificate, maes[0], status[0], inside[0], iterations=lr.iterations,
                       active_members=[0], ks_gap=problem.ks_gap(lr.values))
     kind = "worst" if objective == "worst" else "mean"
-    active = [0] if kind == "worst" else list(range(min(len(members), 9)))
+    active = list(getattr(g, "stress", [0]))
+    if kind == "mean":
+        active = sorted(set(active) | set(range(min(len(members), 9))))
     total = 0
     lr = None
     for rnd in range(MAX_ROUNDS):
