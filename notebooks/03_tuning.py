@@ -19,8 +19,9 @@
 # `tuning.objective.TuningProblem` turns the simulated closed loop into one CasADi Function of the
 # scaled free gains theta (log-gains over the paper's values, gain = nominal*exp(theta)):
 # the smooth MAE surrogate J [mm] and the validity-domain constraints c(theta) <= 0, with their
-# exact derivatives by CasADi's AD through every sample. `tuning.search.multistart` minimises J
-# from several starts. The full run is `python -m tuning.optimize` (results in `results/`); here
+# exact derivatives by CasADi's AD through every sample. `tuning.tuner.tune` finds gains: independent
+# global runs (seeded screening + CMA-ES through the compiled batch path), each refined by SLSQP with
+# exact derivatives and certified by its KKT residual. The full run is `python -m tuning.optimize` (results in `results/`); here
 # short horizons keep it to seconds. `EHSS_FAST=1` (what the tests set) shortens them further.
 
 # %%
@@ -36,8 +37,10 @@ from ehss_sym.gains import GAIN_NAMES, default_gains, gains_from_vector, gains_v
 from ehss_sym.simulation import loop_config
 from tuning.bandwidth import adrc_from_bandwidths, bandwidths_of
 from tuning.limits import stroke_bound_samples
+from ehss_sym.margins import DesignMargins
 from tuning.objective import TuningProblem
-from tuning.search import make_starts, multistart
+from tuning.space import SearchSpace
+from tuning.tuner import tune
 from tuning.verify import landscape_grid
 
 # tuning.verify imports tuning.figures, which selects the Agg backend: inline figures again in Jupyter
@@ -46,7 +49,7 @@ from tuning.verify import landscape_grid
 FAST = os.environ.get("EHSS_FAST", "0") == "1"
 PD_GRAD_HORIZON = 0.3 if FAST else 1.0  # [s]
 ADRC_GRAD_HORIZON = 0.1  # [s] bandwidth-family ADRCs leave the domain after ~0.1-0.2 s
-TUNE_HORIZON, TUNE_STARTS, TUNE_ITER = (0.5, 2, 10) if FAST else (1.0, 2, 30)
+TUNE_HORIZON, TUNE_RUNS, TUNE_EVALS, TUNE_ITER = (1.0, 2, 150, 150) if FAST else (1.0, 3, 600, 200)
 LANDSCAPE_HORIZON, LANDSCAPE_N = (0.5, 3) if FAST else (5.0, 11)
 TUNED_GAINS = Path.cwd().parent / "results" / "tuned_gains.json"  # run from notebooks/
 print(f"FAST = {FAST}")
@@ -114,37 +117,42 @@ fig.tight_layout()
 # %% [markdown]
 # ## A short tuning run
 #
-# PD over a short horizon, from the paper's gains and one grid start (`make_starts`), a few
-# iterations of the trust-region SLSQP of `tuning.search`. Each result is re-simulated exactly
-# (`simulate`, status by R8) and the best feasible one is checked with the other integrator
-# (CVODES at rtol 1e-10).
+# PD over a short horizon: `TUNE_RUNS` independent global runs, each refined by the certified local
+# phase (`tuning.tuner.tune`). Each answer is re-simulated exactly (status by R8, inside the design
+# margins, here none: the paper profile), and the winner is checked with CVODES at rtol 1e-10 and over
+# twice the horizon. The certificate is the relative KKT residual of the smooth problem.
 
 # %%
-prob = problem("pd", TUNE_HORIZON)
+sc_tune = PRESETS["paper"].with_horizon(TUNE_HORIZON)
+cfg_tune = loop_config(sc_tune, "pd", "sampled", "rk", 8)
 paper_pd = gains_vector(default_gains("pd"))
-search = multistart(prob, make_starts("pd", paper_pd, TUNE_STARTS, seed=0), TUNE_ITER)
-bound_mm = 1e3 * stroke_bound_samples(prob.scenario)
-for rec in search.records:
-    print(f"{rec.start.label:>22}: MAE {rec.start_mae_mm:8.3f} -> {rec.mae_mm:8.3f} mm, {rec.status}, "
-          f"{rec.iterations} SLSQP iterations, {rec.wall_s:.1f} s")
-best = search.best
-assert best is not None, search.flags
+space = SearchSpace.build("pd", ("Kp", "Kd"), paper_pd)
+result = tune("tuned", space, cfg_tune, (sc_tune,), DesignMargins(), runs=TUNE_RUNS, seed=0,
+              max_evals=TUNE_EVALS, max_iter=TUNE_ITER)
+bound_mm = 1e3 * stroke_bound_samples(sc_tune)
+for a in result.answers:
+    print(f"run {a.run + 1}: MAE {a.mae_mm:8.3f} mm, {a.status}, {a.certificate.reason} "
+          f"(KKT {a.certificate.optimality:.1e}), {a.iterations} SLSQP iterations")
+best = result.best
+assert best is not None, result.flags
 tuned_pd = gains_from_vector("pd", best.gains)
-print(f"best: {tuned_pd}; check: {best.check}")
-assert best.status == "ok" and best.check["passed"]
-assert bound_mm < best.mae_mm < 0.8 * search.records[0].start_mae_mm
-# the 5 s, 6-start run of `python -m tuning.optimize`, for comparison
+print(f"best: {tuned_pd}; {result.agreement}/{len(result.global_runs)} runs within 0.5 %; check: {best.check}")
+assert best.status == "ok" and best.check["passed"] and best.certificate.converged
+paper_mae = simulate(sc_tune, "pd", integrator="rk").metrics.mae_mm
+assert bound_mm < best.mae_mm < 0.8 * paper_mae
+# the 5 s run of `python -m tuning.optimize`, for comparison
 committed = json.loads(TUNED_GAINS.read_text(encoding="utf-8"))
 print("results/tuned_gains.json:", {s["label"]: (s["gains"], round(s["mae_mm"], 3))
                                     for s in committed["gain_sets"] if s["controller"] == "pd"})
 
 # %%
-runs = {"paper": simulate(prob.scenario, "pd"), "tuned here": simulate(prob.scenario, "pd", tuned_pd)}
+prob_sc = sc_tune
+runs = {"paper": simulate(prob_sc, "pd"), "tuned here": simulate(prob_sc, "pd", tuned_pd)}
 fig, ax = plt.subplots(figsize=(9, 4))
 ax.plot(runs["paper"].t, runs["paper"].y_d, "k--", label="y_d")
 for name, r in runs.items():
     ax.plot(r.t, r.y, label=f"PD {name}: MAE {r.metrics.mae_mm:.1f} mm ({r.status})")
-for s in (prob.scenario.params.stroke, -prob.scenario.params.stroke):
+for s in (prob_sc.params.stroke, -prob_sc.params.stroke):
     ax.axhline(s, color="r", ls=":", lw=1)
 ax.set_xlabel("t [s]")
 ax.set_ylabel("position [m]")

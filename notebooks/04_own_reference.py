@@ -39,13 +39,14 @@ from ehss_sym.gains import GAIN_NAMES, default_gains, gains_from_vector, gains_v
 from ehss_sym.scenario import load_scenario
 from ehss_sym.simulation import loop_config
 from tuning.limits import stroke_bound_samples
-from tuning.objective import TuningProblem
-from tuning.search import make_starts, multistart
+from ehss_sym.margins import DesignMargins
+from tuning.space import SearchSpace
+from tuning.tuner import tune
 
 # %matplotlib inline
 
 FAST = os.environ.get("EHSS_FAST", "0") == "1"
-HORIZON, STARTS, MAX_ITER = (0.5, 2, 8) if FAST else (2.0, 3, 30)  # [s], starts, SLSQP iterations
+HORIZON, RUNS, EVALS, MAX_ITER = (0.5, 1, 120, 60) if FAST else (2.0, 3, 400, 150)  # [s], runs, sims, SLSQP iterations
 print(f"FAST = {FAST}")
 
 # %% [markdown]
@@ -77,18 +78,20 @@ assert scenario.reference.kind == "file" and len(scenario.reference.times) == le
 # %% [markdown]
 # ## Tune PD for it
 #
-# The tuning problem of `tuning.objective` on this scenario (RK4 at 4 substeps, interpreted, no C
-# compile): the paper's gains and grid starts, a few SLSQP iterations each. The stroke bound is
-# zero here (the move stays inside V0/A1), so the MAE could in principle go to zero.
+# The tuner of `python -m tuning.optimize` (`tuning.tuner.tune`) on this scenario, RK4 at 8
+# substeps: seeded global runs, then the certified local phase. The stroke bound is zero here (the
+# move stays inside V0/A1), so the MAE could in principle go to zero.
 
 # %%
-cfg = loop_config(scenario, "pd", "sampled", "rk", 4)
-prob = TuningProblem(scenario, cfg, GAIN_NAMES["pd"], tuple(gains_vector(default_gains("pd"))), compiled=False)
-search = multistart(prob, make_starts("pd", list(prob.nominal), STARTS, seed=0), MAX_ITER, log=lambda *a: None)
-for rec in search.records:
-    print(f"{rec.start.label:>22}: MAE {rec.start_mae_mm:8.3f} -> {rec.mae_mm:8.3f} mm, {rec.status}")
-best = search.best
-assert best is not None, search.flags
+cfg = loop_config(scenario, "pd", "sampled", "rk", 8)
+space = SearchSpace.build("pd", GAIN_NAMES["pd"], gains_vector(default_gains("pd")))
+result = tune("tuned", space, cfg, (scenario,), DesignMargins(), runs=RUNS, seed=0, max_evals=EVALS,
+              max_iter=MAX_ITER)
+for a in result.answers:
+    print(f"run {a.run + 1}: MAE {a.mae_mm:8.3f} mm, {a.status}, {a.certificate.reason}")
+answers = [a for a in result.answers if a.inside]
+assert answers, result.flags
+best = result.best or min(answers, key=lambda a: a.mae_mm)  # certified if it could be, else the best found
 tuned = gains_from_vector("pd", best.gains)
 paper_run = simulate(scenario, "pd", integrator="rk")
 tuned_run = simulate(scenario, "pd", tuned, integrator="rk")
