@@ -43,7 +43,7 @@ from .limits import stroke_bound_closed_form
 from .objective import EPS_M
 from .problem import KS_RHO
 from .space import SearchSpace, parse_bounds
-from .tables import markdown_text, write_tables
+from .tables import attach_limit_ratios, markdown_text, write_tables
 from .tuner import tune
 
 PROG = "optimize"
@@ -309,7 +309,7 @@ def run(args, prep, log) -> dict:
             flags.append(f"{s['controller']}: {s['label']} MAE {s['mae_mm']:.4f} mm is below the stroke bound "
                          f"{bound_mm:.4f} mm: a bug")
     uset = prep["uncertainty"]
-    return {
+    report = {
         "settings": {"scenario": sc.name, "controllers": list(prep["controllers"]), "sets": prep["labels"],
                      "mode": args.mode, "integrator": "rk", "substeps": args.substeps, "horizon_s": sc.horizon,
                      "runs": args.runs, "evals": args.evals, "seed": args.seed, "max_iter": args.max_iter,
@@ -326,6 +326,8 @@ def run(args, prep, log) -> dict:
                      "numpy": np.__version__, "scipy": scipy.__version__},
         "wall_time_s": round(time.perf_counter() - t_start, 2),
     }
+    attach_limit_ratios(report, os.path.join(args.out, "limit.json"))
+    return report
 
 
 def main(argv: list[str] | None = None) -> int:

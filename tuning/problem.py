@@ -82,6 +82,8 @@ class DesignProblem:
     margins: DesignMargins = field(default_factory=DesignMargins)
     ks_rho: float = KS_RHO
     compiled: bool = True
+    executor: object = None
+    """Evaluates the members in parallel when given (``ehss_sym.executor``); results do not depend on it."""
 
     @cached_property
     def active_rows(self) -> np.ndarray:
@@ -89,11 +91,22 @@ class DesignProblem:
         return np.array([k for k in range(8) if k < 6 or self.margins.current_limit is not None])
 
     @cached_property
-    def _kernel(self):
+    def _spec(self) -> KernelSpec:
         names = GAIN_NAMES[self.cfg.controller]
         sens = tuple(names.index(n) for n in self.space.free)
-        spec = KernelSpec(self.members[0], self.cfg, "objective", sens, param_input=True, ks_rho=self.ks_rho)
-        return kernel(spec, self.compiled)
+        return KernelSpec(self.members[0], self.cfg, "objective", sens, param_input=True, ks_rho=self.ks_rho)
+
+    @cached_property
+    def _kernel(self):
+        return kernel(self._spec, self.compiled)
+
+    def _outputs(self, g, which) -> list[dict]:
+        """Kernel outputs for the members ``which`` (in order), in worker processes when there are several."""
+        ex = self.executor
+        if ex is not None and getattr(ex, "workers", 1) > 1 and len(which) > 1:
+            self._kernel  # build (or load) once here: the workers find it in the disk cache
+            return ex.map(_member_outputs, [(self._spec, self.compiled, g, self._params[m]) for m in which])
+        return [_member_outputs((self._spec, self.compiled, g, self._params[m]), self._kernel) for m in which]
 
     @cached_property
     def _params(self) -> list[np.ndarray]:
@@ -111,13 +124,12 @@ class DesignProblem:
         dg_du = np.array([g[names.index(n)] for n in self.space.free]) * self.space.log_span
         rows = self.active_rows
         J, dJ, c, dc, qmax, ks = [], [], [], [], [], []
-        for m in which:
-            out = self._kernel(g=g, p=self._params[m])
+        for m, out in zip(which, self._outputs(g, list(which))):
             k = np.array(out["ks"]).ravel()
             dk = np.array(out["dks"]).reshape(8, -1) * dg_du
             b = self._bounds[m]
             scale = np.where(np.arange(8) >= 6, np.where(np.isfinite(b), b, 1.0), 1.0)
-            J.append(float(out["J"]))
+            J.append(float(np.asarray(out["J"]).ravel()[0]))
             dJ.append(np.array(out["dJ"]).ravel() * dg_du)
             c.append(((k - b) / scale)[rows])
             dc.append((dk / scale[:, None])[rows])
@@ -129,3 +141,11 @@ class DesignProblem:
         """Largest KS over-estimate (KS - hard max) over members and constrained quantities."""
         rows = self.active_rows
         return float(np.max(values.ks[:, rows] - values.qmax[:, rows]))
+
+
+def _member_outputs(item, f=None) -> dict:
+    """Worker task: (spec, compiled, g, p) -> the kernel's J, dJ, ks, dks, qmax as numpy arrays."""
+    spec, compiled, g, p = item
+    f = f if f is not None else kernel(spec, compiled)
+    out = f(g=g, p=p)
+    return {k: np.array(out[k]) for k in ("J", "dJ", "ks", "dks", "qmax")}

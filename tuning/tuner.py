@@ -159,7 +159,7 @@ def _tune(label: str, space: SearchSpace, cfg, members, margins: DesignMargins, 
     robust = len(members) > 1
     gm = tuple(global_members) if global_members else members[:1]
     ev = Evaluator(space, cfg, gm, margins, compiled, executor)
-    problem = DesignProblem(space, cfg, members, margins, ks_rho, compiled)
+    problem = DesignProblem(space, cfg, members, margins, ks_rho, compiled, executor if robust else None)
     granted = []
     for r in range(runs):
         def glog(gen, f, _r=r):
