@@ -111,5 +111,6 @@ def _first_pressure_excursion(t, X, Pr, Ps) -> DomainEvent | None:
                     value = float(extreme(P))
                     first = DomainEvent("pressure", name, float(t[k]), float(bound), value,
                                         f"pressure {name} left [Pr, Ps] at t = {t[k]:.4f} s "
-                                        f"(bound {bound:.6g} Pa, extreme {value:.6g} Pa)")
+                                        f"(bound {bound:.6g} Pa, extreme {value:.6g} Pa, "
+                                        f"{abs(value - bound):.3g} Pa beyond it)")
     return first

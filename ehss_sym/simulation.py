@@ -68,6 +68,21 @@ class SimResult:
     def horizon_s(self) -> float:
         return self.scenario.horizon
 
+    def domain_margins(self) -> dict:
+        """How far the valid part of the run stayed from the validity domain (SPEC 2), in SI units:
+        ``max_abs_y_m``; ``stroke_margin_m`` = V0/A1 - max |y|; ``min_chamber_volume_m3`` =
+        V0 - A1 max |y| (R2); ``pressure_margin_pa`` = the smallest distance of P1, P2 to [Pr, Ps]
+        (negative: outside by that much)."""
+        par = self.scenario.params
+        if len(self.y) == 0:
+            return {"max_abs_y_m": None, "stroke_margin_m": None, "min_chamber_volume_m3": None,
+                    "pressure_margin_pa": None}
+        ymax = float(np.max(np.abs(self.y)))
+        pm = min(float(np.min(self.P1)) - par.Pr, par.Ps - float(np.max(self.P1)),
+                 float(np.min(self.P2)) - par.Pr, par.Ps - float(np.max(self.P2)))
+        return {"max_abs_y_m": ymax, "stroke_margin_m": par.stroke - ymax,
+                "min_chamber_volume_m3": par.V0 - par.A1 * ymax, "pressure_margin_pa": pm}
+
     def as_dict(self) -> dict:
         """The JSON object of ``python -m ehss_sym.simulate`` (no NaN anywhere)."""
         m = self.metrics
@@ -83,6 +98,7 @@ class SimResult:
             "p1_max_pa": m.p1_max_pa,
             "p2_min_pa": m.p2_min_pa,
             "p2_max_pa": m.p2_max_pa,
+            **self.domain_margins(),
             "stop_time_s": self.domain.stop_time_s,
             "domain_event": None if self.domain.event is None else self.domain.event.as_dict(),
             "pressure_event": None if self.domain.pressure_event is None else self.domain.pressure_event.as_dict(),

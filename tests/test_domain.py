@@ -270,3 +270,21 @@ def test_integrator_failure_reports_a_stop_time():
     assert r.domain.stop_time_s == pytest.approx(2e-3, abs=1e-12)
     assert r.as_dict()["stop_time_s"] == pytest.approx(2e-3, abs=1e-12)
     assert "None" not in r.summary()
+
+
+def test_domain_margins_of_a_run_that_stops_and_of_one_that_stays_inside():
+    """Table II stops `invalid` when |y| reaches V0/A1: its last valid sample is within one sample's
+    travel (|v| Ts) of the stroke, and V = A1 times that margin (R2). An `ok` run's pressure margin
+    is positive (the issue's fields of ``simulate --json``)."""
+    from ehss_sym import simulate
+
+    r = simulate("paper", "adrc")
+    assert r.status == "invalid"
+    m = r.domain_margins()
+    assert 0 < m["stroke_margin_m"] <= abs(r.v[-1]) * r.scenario.Ts * 1.5
+    assert m["min_chamber_volume_m3"] == pytest.approx(r.scenario.params.A1 * m["stroke_margin_m"], rel=1e-9)
+    ok = simulate("paper", "pd", integrator="rk")
+    assert ok.status == "ok" and ok.domain_margins()["pressure_margin_pa"] > 0
+    d = ok.as_dict()
+    for key in ("max_abs_y_m", "stroke_margin_m", "min_chamber_volume_m3", "pressure_margin_pa"):
+        assert key in d and d[key] is not None
