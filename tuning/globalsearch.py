@@ -12,9 +12,9 @@ violation, a run that stopped early (chamber volume reached zero, non-finite sta
 domain before it is pulled towards a low MAE. Over several members (robust global phase) the
 fitness is the worst member's.
 
-Why CMA-ES: 2-8 log-gains, a rugged landscape with unstable regions, and no derivative needed;
-scipy's differential_evolution was tried on the same budget (see the closing note of the tuning
-issue): it needs a population of 15 n per generation and reached the same basins more slowly.
+Why CMA-ES: 2-8 log-gains, a rugged landscape with unstable regions and cliffs (a run that reaches
+the stroke stops), no derivative needed, and an ask/tell interface that lets one batch path
+evaluate whole populations (STYLE: keep the evaluation outside the optimiser).
 """
 from __future__ import annotations
 

@@ -200,9 +200,16 @@ def _tune(label: str, space: SearchSpace, cfg, members, margins: DesignMargins, 
             break
         flags.append(f"{label}: run {a.run + 1}'s answer failed the trust check: {a.check}")
     if best is None:
-        uncertified = [a for a in answers if a.inside]
+        uncertified = sorted((a for a in answers if a.inside and not a.certificate.converged), key=lambda a: a.score)
         flags.append(f"{label}: no answer was certified converged, inside the margins and trusted"
                      + (f" ({len(uncertified)} inside but not certified)" if uncertified else ""))
+        for a in uncertified:  # report the best trusted one, marked as not converged
+            a.check = trust_check(cfg, members[0], a.gains, a.mae_mm, margins)
+            if a.check["passed"]:
+                best = a
+                flags.append(f"{label}: reported run {a.run + 1}'s answer, NOT certified "
+                             f"({a.certificate.reason}, KKT {a.certificate.optimality:.2e})")
+                break
     agree = 0
     if best is not None:
         agree = sum(1 for a in answers if a.inside and abs(a.score - best.score) <= AGREE_RTOL * best.score)
