@@ -21,7 +21,7 @@ import numpy as np
 from .closedloop import LoopConfig
 from .errors import InputError
 from .fastpath import METRIC_NAMES, KernelSpec, kernel
-from .gains import GAIN_NAMES, check_controller, gains_vector
+from .gains import GAIN_NAMES, check_controller, gain_matrix, gains_vector
 from .integrators import DEFAULT_SUBSTEPS
 from .simulation import loop_config, resolve_scenario
 
@@ -116,15 +116,14 @@ def batch_metrics(scenario="paper", controller: str = "pd", gains=None, mode: st
     ``threads``: default all cores. ``cfg`` overrides mode/substeps (it must be an ``rk`` loop of
     the scenario's horizon). The integrator is RK4 with ``substeps`` steps per sample.
     """
+    # --- input validation (the same rules as simulate: ehss_sym.gains.gain_matrix) ---
     check_controller(controller)
     sc = resolve_scenario(scenario, horizon)
-    rows = [gains_vector(g) if not isinstance(g, (list, tuple, np.ndarray)) else list(g) for g in gains]
-    G = np.asarray(rows, float)
-    ng = len(GAIN_NAMES[controller])
-    if G.ndim != 2 or G.shape[1] != ng or len(G) == 0:
-        raise InputError(f"gains must be a non-empty list of {ng}-vectors for {controller}, got shape {G.shape}")
-    if not np.all(np.isfinite(G)):
-        raise InputError("every gain must be finite")
+    G = gain_matrix(controller, gains)
+    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, (int, np.integer))
+                                or threads < 1):
+        raise InputError(f"threads must be an integer >= 1 or None (all cores), got {threads!r}")
+    # --- end of input validation ---
     if cfg is None:
         cfg = loop_config(sc, controller, mode, "rk", substeps)
     spec = KernelSpec(sc, cfg, "metrics")

@@ -9,7 +9,10 @@ Exit status: 0 when the simulation ran, whatever its status (``ok``, ``left_doma
 ``invalid``, ``diverged``); 2 for bad input (one line ``simulate: error: ...`` on stderr,
 nothing written); 1 for an internal failure (one line; a traceback and the captured
 CasADi output only when the environment variable ``EHSS_DEBUG`` is set to a value other
-than empty or ``0``).
+than empty or ``0``); 130 on Ctrl-C or SIGTERM (one line, nothing written).
+
+The limits every command applies (``MAX_SUBSTEPS``, ``MAX_SAMPLES``, ``RTOL_MIN`` ...) and the
+argparse types that enforce them live here, so all commands share them.
 """
 from __future__ import annotations
 
@@ -25,7 +28,8 @@ from .errors import InputError
 from .gains import CONTROLLERS, GAIN_NAMES, default_gains, gains_dict, parse_gains
 from .controllers import MODES
 from .integrators import DEFAULT_RTOL, DEFAULT_SUBSTEPS, INTEGRATORS, SIMULATE_INTEGRATOR
-from .io import OneLineArgumentParser, atomic_target, captured_output, json_text, one_line, write_atomic
+from .io import (OneLineArgumentParser, atomic_target, captured_output, interrupt_message, json_text, one_line,
+                 output_kind, terminate_as_interrupt, write_atomic)
 from .scenario import PRESETS, load_scenario
 
 PROG = "simulate"
@@ -37,16 +41,76 @@ def debug_enabled() -> bool:
     return os.environ.get("EHSS_DEBUG", "") not in ("", "0")
 
 
+# --- limits shared by every command (docs/GUARANTEES.md) ------------------------------------
+
+MAX_SUBSTEPS = 1000
+"""RK4 steps per sample at most: 1000 steps of a 1 ms sample is a 1 us step, far finer than any
+accuracy the project needs (4 agree with CVODES to ~1e-6 relative away from the pressure bounds)."""
+MAX_SAMPLES = 200_000
+"""Samples N = T*fs of one simulation at most (200 s at 1 kHz). A run keeps every sample: measured
+peak memory 748 MB for 500 s (5e5 samples, PD, rk), ~1.4 kB per sample, so the limit bounds one run
+near 300 MB (``--horizon 1e9`` used to reach 6.8 GB before a MemoryError)."""
+MAX_TUNING_SAMPLES = 100_000
+"""Samples of a tuning run at most (100 s at 1 kHz): the compiled kernel embeds y_d(t_k) of every
+sample in its C source, and every start simulates the horizon many times."""
+MAX_RK_STEPS = 100_000_000
+"""N x substeps at most for one rk run (~1e8 RK4 steps is minutes of CPU)."""
+RTOL_MIN = 1e-15
+"""Smallest CVODES relative tolerance accepted. Measured (paper scenario, atol 1e-10): 1e-16 still
+runs, 1e-17 and below fail at t = 0 (CVODES: tolerance too small); anything below ~5 machine epsilons
+(1.1e-15) cannot be honoured by double precision, so it is refused rather than reported as diverged."""
+RTOL_MAX = 1e-2
+"""Largest CVODES relative tolerance accepted (above 1 % the numbers mean nothing)."""
+MAX_ITER = 10_000
+"""Local-solver iterations per start at most (``--max-iter``)."""
+MAX_STARTS = 1_000
+"""Starts per controller at most (``--starts``)."""
+SEED_MAX = 2**32 - 1
+"""Seeds are integers 0 .. 2**32 - 1 (``--seed``)."""
+MAX_REPEAT = 10_000
+"""Repeats of a timing at most (``benchmarks --repeat``)."""
+
+
 # --- argument types (argparse turns ArgumentTypeError into one error line) ---------------
 
+def int_in(low: int, high: int, what: str = "integer"):
+    """An argparse type: an integer ``low <= n <= high`` (messages name the allowed range)."""
+    allowed = f"allowed: {what}s {low} .. {high}"
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text.strip())
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer ({allowed})") from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"{text!r} is out of range ({allowed})")
+        return value
+
+    parse.__name__ = what
+    return parse
+
+
+def float_in(low: float, high: float, what: str = "number", low_open: bool = True):
+    """An argparse type: a finite number in (low, high] (``low_open``) or [low, high]."""
+    lo = f"> {low:g}" if low_open else f">= {low:g}"
+    allowed = f"allowed: finite {what} {lo} and <= {high:g}"
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number ({allowed})") from None
+        if not math.isfinite(value) or value > high or value < low or (low_open and value == low):
+            raise argparse.ArgumentTypeError(f"{text!r} is not allowed ({allowed})")
+        return value
+
+    parse.__name__ = what
+    return parse
+
+
 def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer (allowed: integers >= 1)") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{value} is < 1 (allowed: integers >= 1)")
-    return value
+    """An integer >= 1 (no upper limit; prefer :func:`int_in` with a documented one)."""
+    return int_in(1, 10**18)(text)
 
 
 def _positive_float(what: str):
@@ -61,6 +125,30 @@ def _positive_float(what: str):
 
     parse.__name__ = what
     return parse
+
+
+substeps_type = int_in(1, MAX_SUBSTEPS)
+"""``--substeps``: 1 .. MAX_SUBSTEPS."""
+rtol_type = float_in(RTOL_MIN, RTOL_MAX, "number", low_open=False)
+"""``--rtol``: RTOL_MIN .. RTOL_MAX."""
+seed_type = int_in(0, SEED_MAX)
+"""``--seed``: 0 .. SEED_MAX."""
+max_iter_type = int_in(1, MAX_ITER)
+starts_type = int_in(1, MAX_STARTS)
+horizon_type = _positive_float("number of seconds")
+"""``--horizon``: finite > 0; the sample count is bounded by :func:`check_run_size`."""
+
+
+def check_run_size(scenario, integrator: str = "rk", substeps: int = 1, max_samples: int = MAX_SAMPLES,
+                   what: str = "a run") -> None:
+    """Raise InputError if ``scenario``'s horizon asks for more samples (or RK4 steps) than allowed."""
+    n = scenario.n_samples
+    if n > max_samples:
+        raise InputError(f"horizon {scenario.horizon:g} s at fs = {scenario.fs:g} Hz is {n} samples; {what} allows "
+                         f"at most {max_samples} (a shorter --horizon or a lower fs)")
+    if integrator == "rk" and n * substeps > MAX_RK_STEPS:
+        raise InputError(f"{n} samples x {substeps} substeps = {n * substeps} RK4 steps; at most {MAX_RK_STEPS} "
+                         "are allowed (fewer --substeps or a shorter --horizon)")
 
 
 def _gains_help() -> str:
@@ -98,16 +186,19 @@ def build_parser() -> OneLineArgumentParser:
                              f"{DEFAULT_RTOL:g}); rk: fixed-step classical RK4 with --substeps steps per sample "
                              f"(default {DEFAULT_SUBSTEPS}), about 5x faster but off by mm where a pressure "
                              f"rides Ps or Pr (default: {SIMULATE_INTEGRATOR})")
-    parser.add_argument("--substeps", type=_positive_int, default=DEFAULT_SUBSTEPS, metavar="N",
-                        help=f"RK4 steps per sample, an integer >= 1 (rk only; default {DEFAULT_SUBSTEPS})")
-    parser.add_argument("--rtol", type=_positive_float("number"), default=DEFAULT_RTOL, metavar="X",
-                        help=f"CVODES relative tolerance, > 0 (cvodes only; default {DEFAULT_RTOL:g})")
-    parser.add_argument("--horizon", type=_positive_float("number of seconds"), default=None, metavar="SECONDS",
-                        help="simulated time T [s], a whole number of samples (default: the scenario's, "
-                             "5 s for paper)")
+    parser.add_argument("--substeps", type=substeps_type, default=DEFAULT_SUBSTEPS, metavar="N",
+                        help=f"RK4 steps per sample, an integer 1 .. {MAX_SUBSTEPS} (rk only; default "
+                             f"{DEFAULT_SUBSTEPS})")
+    parser.add_argument("--rtol", type=rtol_type, default=DEFAULT_RTOL, metavar="X",
+                        help=f"CVODES relative tolerance, {RTOL_MIN:g} .. {RTOL_MAX:g} (cvodes only; default "
+                             f"{DEFAULT_RTOL:g})")
+    parser.add_argument("--horizon", type=horizon_type, default=None, metavar="SECONDS",
+                        help="simulated time T [s], a whole number of samples, at most "
+                             f"{MAX_SAMPLES} samples (default: the scenario's, 5 s for paper)")
     parser.add_argument("--json", default=None, metavar="PATH",
-                        help="write the result as a JSON object to PATH ('-': stdout, and the summary "
-                             "goes to stderr)")
+                        help="write the result as a JSON object to PATH ('-' or /dev/stdout: stdout, and the "
+                             "summary goes to stderr; a regular file is replaced atomically, a device or FIFO "
+                             "is written in place, a read-only file is refused)")
     parser.add_argument("--plot", default=None, metavar="PATH.png",
                         help="save position, error, current and pressures to a PNG file")
     parser.add_argument("--quiet", action="store_true", help="do not print the summary")
@@ -117,21 +208,15 @@ def build_parser() -> OneLineArgumentParser:
 # --- validation of the output targets ------------------------------------------------------
 
 def check_output_target(path: str, option: str, suffix: str | None = None) -> None:
-    """Raise InputError unless ``path`` can receive a new file (directory exists, right suffix)."""
+    """Raise InputError unless ``path`` can receive the output (see ``ehss_sym.io.output_kind``):
+    a new or writable regular file in an existing directory, a character device, a FIFO or
+    ``/dev/stdout``; with the right ``suffix`` if one is required."""
+    if path == "":
+        raise InputError(f"{option} path is empty (allowed: a file in an existing directory)")
     if suffix is not None and not path.lower().endswith(suffix):
         raise InputError(f"{option} {path!r} must end in {suffix} (allowed: a {suffix} file in an existing "
                          "directory)")
-    if path == "":
-        raise InputError(f"{option} path is empty (allowed: a file in an existing directory)")
-    target = Path(path)
-    directory = target.parent
-    if not directory.is_dir():
-        raise InputError(f"{option} {path!r}: directory {str(directory)!r} does not exist (allowed: a file in "
-                         "an existing directory)")
-    if target.is_dir():
-        raise InputError(f"{option} {path!r} is a directory (allowed: a file in an existing directory)")
-    if not os.access(directory, os.W_OK | os.X_OK):
-        raise InputError(f"{option} {path!r}: directory {str(directory)!r} is not writable")
+    output_kind(path, option)
 
 
 def prepare(args: argparse.Namespace) -> dict:
@@ -150,6 +235,7 @@ def prepare(args: argparse.Namespace) -> dict:
     if scenario.n_samples < 1:
         raise InputError(f"horizon = {scenario.horizon!r} s is shorter than one sample "
                          f"(allowed: whole multiples >= 1 of Ts = {scenario.Ts!r} s)")
+    check_run_size(scenario, args.integrator, args.substeps)
     gains = parse_gains(args.controller, args.gains)
     if args.json is not None and args.json != "-":
         check_output_target(args.json, "--json")
@@ -178,7 +264,7 @@ def run(args: argparse.Namespace, kwargs: dict) -> None:
     record["wall_time_s"] = wall
     text = json_text(record) if args.json is not None else None  # fails before anything is written
 
-    summary_stream = sys.stderr if args.json == "-" else sys.stdout
+    summary_stream = sys.stderr if args.json is not None and json_to_stdout(args.json) else sys.stdout
     if args.plot is None:
         _write_json(args.json, text)
     else:
@@ -194,6 +280,13 @@ def run(args: argparse.Namespace, kwargs: dict) -> None:
     if not args.quiet:
         summary_stream.write(result.summary() + "\n")
         summary_stream.flush()
+
+
+def json_to_stdout(path: str) -> bool:
+    """True when ``--json`` sends the JSON to standard output (``-``, ``/dev/stdout``, ``/dev/fd/1``)."""
+    from .io import _fd_of
+
+    return path == "-" or _fd_of(path) == 1
 
 
 def _write_json(path: str | None, text: str | None) -> None:
@@ -217,13 +310,14 @@ def main(argv: list[str] | None = None) -> int:
     if args is None:
         return status
     try:
-        kwargs = prepare(args)
-        run(args, kwargs)
+        with terminate_as_interrupt():  # SIGTERM is handled as Ctrl-C: exit 130, one line
+            kwargs = prepare(args)
+            run(args, kwargs)
     except InputError as exc:
         _error("error", exc)
         return 2
-    except KeyboardInterrupt:
-        _error("error", "interrupted")
+    except KeyboardInterrupt as exc:
+        _error("error", interrupt_message(exc))
         return 130
     except Exception as exc:  # noqa: BLE001 - the command's last line of defence
         if debug_enabled():

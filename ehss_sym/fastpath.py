@@ -8,8 +8,10 @@ the tuning objective, with its forward sensitivities, into one SX Function ``fol
 - compiled: CasADi generates the C of both; a 40-line C driver (written here) loops over the N
   samples in place (two Z buffers, no trajectory in memory) and exposes CasADi's external API;
   gcc builds it into a shared object cached under ``cache_dir()`` keyed by the SHA-256 of the
-  source, compiler and flags, so a second process pays no compile. Files are written to a
-  temporary name in the cache directory and renamed atomically (safe for concurrent processes).
+  source, compiler and flags, so a second process pays no compile. Beside each ``.so`` a digest
+  file (size, SHA-256 over key and bytes) is checked before every load: a truncated or foreign
+  kernel is rebuilt, never loaded. Builds lock the cache directory and publish by atomic rename
+  (safe for concurrent processes); stale temporaries of killed builds are removed.
 - fallback (no compiler, or ``compiled=False``): the same two Functions in CasADi's virtual
   machine, the loop as ``fold_step.mapaccum`` (said once on stderr, not an error).
 
@@ -120,8 +122,99 @@ def source_key(source: str, compiler: str) -> str:
     return h.hexdigest()
 
 
+STALE_TMP_S = 600.0
+"""A compile temporary (``.*.c``, ``.*.so.tmp``, ``.*.sha256.tmp``) older than this [s] is debris of a
+killed process and is removed by the next build in the cache directory."""
+_TMP_SUFFIXES = (".c", ".so.tmp", ".sha256.tmp")
+
+
+def digest_path(so_path: Path) -> Path:
+    """The sidecar of a cached kernel: ``<name>.so.sha256`` (size, digest and cache key)."""
+    return so_path.with_name(so_path.name + ".sha256")
+
+
+def kernel_digest(key: str, data: bytes) -> str:
+    """SHA-256 of the cache key and the shared object's bytes: a valid kernel stored under another
+    key's name does not verify."""
+    return hashlib.sha256(key.encode() + b"\0" + data).hexdigest()
+
+
+def verify_cached(so_path: Path, key: str) -> str | None:
+    """None if ``so_path`` is the intact kernel of ``key``, else why not (one phrase)."""
+    side = digest_path(so_path)
+    try:
+        fields = dict(zip(*[iter(side.read_text(encoding="ascii").split())] * 2))
+    except (OSError, UnicodeDecodeError):
+        return "its digest file is missing or unreadable"
+    try:
+        size = so_path.stat().st_size
+        if fields.get("key") != key:
+            return "it belongs to another cache key"
+        if str(size) != fields.get("size"):
+            return f"its size is {size} bytes, {fields.get('size')} were written"
+        if kernel_digest(key, so_path.read_bytes()) != fields.get("sha256"):
+            return "its digest does not match"
+    except OSError as exc:
+        return f"it cannot be read ({exc.strerror or exc})"
+    return None
+
+
+def _clean_stale_temporaries(d: Path) -> None:
+    """Remove compile temporaries of killed processes (older than ``STALE_TMP_S``)."""
+    import time
+
+    now = time.time()
+    try:
+        entries = list(os.scandir(d))
+    except OSError:
+        return
+    for e in entries:
+        if e.name.startswith(".") and e.name.endswith(_TMP_SUFFIXES):
+            try:
+                if e.is_file(follow_symlinks=False) and now - e.stat(follow_symlinks=False).st_mtime > STALE_TMP_S:
+                    os.remove(e.path)
+            except OSError:
+                pass
+
+
+class _CacheLock:
+    """Exclusive ``flock`` on the cache directory itself (no lock file): one build at a time."""
+
+    def __init__(self, d: Path):
+        self.d, self.fd = d, None
+
+    def __enter__(self):
+        try:
+            import fcntl
+        except ImportError:
+            return self
+        self.fd = os.open(self.d, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+        fcntl.flock(self.fd, fcntl.LOCK_EX)
+        return self
+
+    def __exit__(self, *exc):
+        if self.fd is not None:
+            os.close(self.fd)  # releases the lock
+        return False
+
+
+def discard_cached(so_path: Path) -> None:
+    """Remove a cached kernel and its digest file (missing ones are fine)."""
+    for path in (so_path, digest_path(so_path)):
+        try:
+            os.remove(path)
+        except FileNotFoundError:
+            pass
+
+
 def build_shared(name: str, source: str, compiler: str | None = None) -> Path:
-    """The shared object of ``source`` in the cache: compiled at most once per key, atomically renamed."""
+    """The shared object of ``source`` in the cache, verified; compiled at most once per key.
+
+    A cached ``.so`` is used only if its digest file (size, SHA-256 over key and bytes, the key)
+    matches; a damaged or foreign one is said once on stderr, removed and rebuilt. Builds hold an
+    exclusive lock on the cache directory and publish by atomic rename (digest file first, then the
+    ``.so``); stale temporaries of killed builds are removed.
+    """
     compiler = compiler or find_compiler()
     if compiler is None:
         raise FileNotFoundError("no C compiler (set $CC or install gcc)")
@@ -129,29 +222,56 @@ def build_shared(name: str, source: str, compiler: str | None = None) -> Path:
     d = cache_dir()
     d.mkdir(parents=True, exist_ok=True)
     target = d / f"{name}-{key[:24]}.so"
-    if target.is_file():
+    if target.is_file() and verify_cached(target, key) is None:
         STATS.cache_hits += 1
         return target
     import time
 
-    t0 = time.perf_counter()
-    fd, c_path = tempfile.mkstemp(prefix=f".{name}-", suffix=".c", dir=d)
-    so_tmp = c_path[:-2] + ".so.tmp"
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(source)
-        proc = subprocess.run([compiler, *COMPILE_FLAGS, c_path, "-o", so_tmp, "-lm"], capture_output=True,
-                              text=True)
-        if proc.returncode != 0:
-            raise RuntimeError(f"{compiler} failed on {name}: {proc.stderr.strip()[:500]}")
-        os.replace(so_tmp, target)
-    finally:
-        for path in (c_path, so_tmp):
-            if os.path.exists(path):
-                os.remove(path)
+    with _CacheLock(d):
+        if target.exists():
+            problem = verify_cached(target, key)
+            if problem is None:  # built by another process while we waited
+                STATS.cache_hits += 1
+                return target
+            _say_once(f"damaged-{target.name}", f"cached kernel {target.name} failed verification ({problem}): rebuilding it")
+            discard_cached(target)
+        _clean_stale_temporaries(d)
+        t0 = time.perf_counter()
+        fd, c_path = tempfile.mkstemp(prefix=f".{name}-", suffix=".c", dir=d)
+        so_tmp = c_path[:-2] + ".so.tmp"
+        side_tmp = c_path[:-2] + ".sha256.tmp"
+        try:
+            with os.fdopen(fd, "w") as fh:
+                fh.write(source)
+            proc = subprocess.run([compiler, *COMPILE_FLAGS, c_path, "-o", so_tmp, "-lm"], capture_output=True,
+                                  text=True)
+            if proc.returncode != 0:
+                raise RuntimeError(f"{compiler} failed on {name}: {proc.stderr.strip()[:500]}")
+            data = Path(so_tmp).read_bytes()
+            Path(side_tmp).write_text(f"sha256 {kernel_digest(key, data)} size {len(data)} key {key}\n",
+                                      encoding="ascii")
+            os.replace(side_tmp, digest_path(target))
+            os.replace(so_tmp, target)
+        finally:
+            for path in (c_path, so_tmp, side_tmp):
+                if os.path.exists(path):
+                    os.remove(path)
     STATS.compiles += 1
     STATS.compile_s += time.perf_counter() - t0
     return target
+
+
+def load_kernel(name: str, source: str, compiler: str) -> ca.Function:
+    """``ca.external`` of the verified cached kernel; a load failure is said in one line, the kernel
+    is rebuilt once and loaded again (RuntimeError if that fails too)."""
+    path = build_shared(name, source, compiler)
+    try:
+        return ca.external(name, str(path))
+    except RuntimeError as exc:
+        first = next((ln.strip() for ln in str(exc).splitlines() if ln.strip()), "")
+        _say_once(f"load-{name}", f"loading cached kernel {path.name} failed ({first[:160]}): rebuilding it")
+        discard_cached(path)
+        return ca.external(name, str(build_shared(name, source, compiler)))
 
 
 # ------------------------------------------------------------------------------------------ kernels
@@ -415,8 +535,7 @@ def kernel(spec: KernelSpec, compiled: bool = True) -> ca.Function:
         else:
             source = kernel_source(spec)
             try:
-                path = build_shared(spec.label, source, compiler)
-                return ca.external(spec.label, str(path))
+                return load_kernel(spec.label, source, compiler)
             except (RuntimeError, OSError) as exc:
                 STATS.fallbacks += 1
                 _say_once(f"failed-{spec.label}", f"compiling {spec.label} failed ({str(exc)[:200]}); "

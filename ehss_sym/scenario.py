@@ -181,7 +181,7 @@ def load_scenario(spec: str | Path) -> Scenario:
     if not path.is_file():
         raise InputError(f"scenario file {text!r} not found")
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        data = tomllib.loads(path.read_text(encoding="utf-8-sig"))  # a UTF-8 byte-order mark is accepted
     except OSError as exc:
         raise InputError(f"scenario file {text!r} cannot be read: {exc.strerror}") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:

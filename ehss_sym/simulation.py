@@ -13,7 +13,7 @@ from .closedloop import LoopConfig, closed_loop, loop_sample, sample_times
 from .controllers import initial_controller_state
 from .domain import DomainReport, check_domain
 from .errors import InputError
-from .gains import GAIN_CLASSES, GAIN_NAMES, check_controller, gains_dict, gains_from_vector, gains_vector, make_gains
+from .gains import check_controller, coerce_gains, gains_dict, gains_vector
 from .io import captured_output
 from .integrators import DEFAULT_ATOL, DEFAULT_RTOL, DEFAULT_SUBSTEPS, SIMULATE_INTEGRATOR
 from .metrics import Metrics, compute_metrics
@@ -166,16 +166,8 @@ def resolve_scenario(scenario, horizon=None) -> Scenario:
 
 
 def resolve_gains(controller: str, gains):
-    if gains is None:
-        return make_gains(controller)
-    if isinstance(gains, dict):
-        return make_gains(controller, gains)
-    if is_dataclass(gains) and isinstance(gains, GAIN_CLASSES[controller]):
-        return gains
-    if isinstance(gains, (list, tuple, np.ndarray)) and len(gains) == len(GAIN_NAMES[controller]):
-        return gains_from_vector(controller, gains)
-    raise InputError(f"gains for {controller} must be a dict, a {GAIN_CLASSES[controller].__name__} or a sequence "
-                     f"ordered as ({', '.join(GAIN_NAMES[controller])}), got {gains!r}")
+    """One gain set of ``controller`` from any allowed form (``ehss_sym.gains.coerce_gains``)."""
+    return coerce_gains(controller, gains)
 
 
 def loop_config(scenario: Scenario, controller: str, mode: str = "sampled", integrator: str = "rk",

@@ -112,7 +112,7 @@ def fresh(tmp_path, monkeypatch):
 @pytest.mark.skipif(not HAVE_CC, reason="no C compiler: nothing is compiled")
 def test_second_build_hits_the_disk_cache_and_writes_nothing_else(fresh):
     """First build compiles once into $EHSS_CACHE_DIR; a second (in-process cache cleared) loads the same
-    .so without compiling. Only the .so is left in the cache and nothing is written to the cwd."""
+    .so without compiling. Only the .so and its digest file are left in the cache, nothing in the cwd."""
     cache, work = fresh
     sp = spec("pd", 0.01, kind="metrics")
     c0, h0 = STATS.compiles, STATS.cache_hits
@@ -123,7 +123,8 @@ def test_second_build_hits_the_disk_cache_and_writes_nothing_else(fresh):
     assert (STATS.compiles, STATS.cache_hits) == (c0 + 1, h0 + 1)
     np.testing.assert_array_equal(a[0], b[0])
     files = sorted(p.name for p in cache.iterdir())
-    assert len(files) == 1 and files[0].endswith(".so") and files[0].startswith(sp.label), files
+    assert len(files) == 2 and files[0].endswith(".so") and files[0].startswith(sp.label), files
+    assert files[1] == files[0] + ".sha256"  # the digest file checked before every load
     assert list(work.iterdir()) == []
 
 

@@ -18,10 +18,6 @@ running sums and extremes, compiled to C and cached on disk.
 from __future__ import annotations
 
 from dataclasses import dataclass
-import atexit
-import os
-import shutil
-import tempfile
 from functools import cached_property
 
 import casadi as ca
@@ -38,17 +34,10 @@ EPS_M = FAST_EPS_M
 """Smoothing of |e| [m]: sqrt(e^2 + eps^2) - |e| <= eps = 0.1 mm per sample, small against MAEs of tens of mm
 (defined once, in ``ehss_sym.fastpath``, whose kernel computes the surrogate)."""
 
-def jit_options() -> dict:
-    """CasADi JIT options (system C compiler) for the ``cvodes`` objective, or {} if there is none.
-
-    Sources and objects go to a private temporary directory, never to the working directory.
-    """
-    if shutil.which("gcc") is None and shutil.which("cc") is None:
-        return {}
-    tmp = tempfile.mkdtemp(prefix="ehss_jit_")
-    atexit.register(shutil.rmtree, tmp, True)
-    return {"jit": True, "compiler": "shell", "jit_name": "tuning_eval",
-            "jit_options": {"flags": ["-O2"], "verbose": False, "directory": tmp + os.sep}}
+# No CasADi JIT for the ``cvodes`` objective: its Function embeds a CVODES integrator node, which
+# CasADi cannot code-generate ("Code generation not supported for CvodesInterface"), so
+# ``jit=True`` made every ``--integrator cvodes`` run fail wherever gcc exists. The work is inside
+# CVODES anyway; the ``rk`` fast path is the compiled one.
 
 
 PRESSURE_CONSTRAINTS = ("P1_max", "P1_min", "P2_max", "P2_min")
@@ -157,7 +146,7 @@ class TuningProblem:
                 (ca.mmax(X[3, :]) - par.Ps) / span, (par.Pr - ca.mmin(X[3, :])) / span]
         c = ca.vertcat(*[cons[k] for k in rows])
         f = ca.Function("tuning_eval", [theta], [J, c, ca.gradient(J, theta), ca.jacobian(c, theta)],
-                        ["theta"], ["J", "c", "dJ", "dc"], jit_options() if self.compiled else {})
+                        ["theta"], ["J", "c", "dJ", "dc"])
         assert not f.has_free()
         return f
 

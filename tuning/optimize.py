@@ -18,13 +18,15 @@ import casadi
 import numpy as np
 import scipy
 
-from ehss_sym.cli import _positive_float, _positive_int, check_output_target, debug_enabled
+from ehss_sym.cli import (MAX_ITER, MAX_STARTS, MAX_SUBSTEPS, MAX_TUNING_SAMPLES, RTOL_MAX, RTOL_MIN, SEED_MAX,
+                          check_run_size, debug_enabled, horizon_type, max_iter_type, rtol_type, seed_type,
+                          starts_type, substeps_type)
 from ehss_sym.closedloop import LoopConfig
 from ehss_sym.controllers import MODES
 from ehss_sym.errors import InputError
 from ehss_sym.gains import CONTROLLERS, GAIN_NAMES, default_gains, gains_dict, gains_from_vector, gains_vector
 from ehss_sym.integrators import DEFAULT_RTOL, INTEGRATORS
-from ehss_sym.io import OneLineArgumentParser, json_text, run_guarded
+from ehss_sym.io import OneLineArgumentParser, check_output_set, json_text, run_guarded
 from ehss_sym.linearize import loop_spectral_radius
 from ehss_sym.scenario import PRESETS, Scenario, load_scenario
 from ehss_sym.simulation import loop_config, simulate
@@ -32,7 +34,7 @@ from ehss_sym.simulation import loop_config, simulate
 from .limits import stroke_bound_closed_form
 from .objective import EPS_M, TuningProblem
 from .search import make_starts, multistart
-from .tables import markdown_text, write_tables
+from .tables import TABLE_FILES, markdown_text, write_tables
 
 PROG = "optimize"
 DEFAULT_STARTS = 6
@@ -59,16 +61,20 @@ def build_parser() -> OneLineArgumentParser:
                    help=f"integrator of the tuning runs: rk (RK4, --substeps per sample, default "
                         f"{TUNING_SUBSTEPS}) or cvodes (--rtol, default {DEFAULT_RTOL:g}); the winner is checked "
                         "with the other one at tight tolerance (default: rk)")
-    p.add_argument("--substeps", type=_positive_int, default=TUNING_SUBSTEPS, metavar="N")
-    p.add_argument("--rtol", type=_positive_float("number"), default=DEFAULT_RTOL, metavar="X")
-    p.add_argument("--horizon", type=_positive_float("number of seconds"), default=None, metavar="SECONDS",
-                   help="simulated time [s], a whole number of samples (default: the scenario's)")
-    p.add_argument("--starts", type=_positive_int, default=DEFAULT_STARTS, metavar="N",
+    p.add_argument("--substeps", type=substeps_type, default=TUNING_SUBSTEPS, metavar="N",
+                   help=f"RK4 steps per sample, 1 .. {MAX_SUBSTEPS} (default {TUNING_SUBSTEPS})")
+    p.add_argument("--rtol", type=rtol_type, default=DEFAULT_RTOL, metavar="X",
+                   help=f"CVODES relative tolerance, {RTOL_MIN:g} .. {RTOL_MAX:g} (default {DEFAULT_RTOL:g})")
+    p.add_argument("--horizon", type=horizon_type, default=None, metavar="SECONDS",
+                   help=f"simulated time [s], a whole number of samples, at most {MAX_TUNING_SAMPLES} samples "
+                        "(default: the scenario's)")
+    p.add_argument("--starts", type=starts_type, default=DEFAULT_STARTS, metavar="N",
                    help=f"starts per controller: the paper's gains, a grid, then seeded random draws "
-                        f"(default {DEFAULT_STARTS})")
-    p.add_argument("--seed", type=int, default=0, help="seed of the random starts (default 0)")
-    p.add_argument("--max-iter", type=_positive_int, default=DEFAULT_MAX_ITER, metavar="N",
-                   help=f"SLSQP iterations per start (default {DEFAULT_MAX_ITER})")
+                        f"(1 .. {MAX_STARTS}; default {DEFAULT_STARTS})")
+    p.add_argument("--seed", type=seed_type, default=0,
+                   help=f"seed of the random starts, an integer 0 .. {SEED_MAX} (default 0)")
+    p.add_argument("--max-iter", type=max_iter_type, default=DEFAULT_MAX_ITER, metavar="N",
+                   help=f"SLSQP iterations per start, 1 .. {MAX_ITER} (default {DEFAULT_MAX_ITER})")
     p.add_argument("--free", default="", metavar="NAME[,NAME]",
                    help="also tune these gains (ADRC's b0 is fixed at Table II's value unless freed)")
     p.add_argument("--allow-pressure-excursions", action="store_true",
@@ -93,6 +99,7 @@ def prepare(args) -> dict:
     scenario = load_scenario(args.scenario)
     if args.horizon is not None:
         scenario = scenario.with_horizon(args.horizon)
+    check_run_size(scenario, args.integrator, args.substeps, MAX_TUNING_SAMPLES, "a tuning run")
     controllers = CONTROLLERS if args.controller == "both" else (args.controller,)
     extra = [n.strip() for n in args.free.split(",") if n.strip()]
     allowed = sorted({n for c in controllers for n in GAIN_NAMES[c]})
@@ -101,9 +108,7 @@ def prepare(args) -> dict:
             raise InputError(f"--free: unknown gain {n!r} (allowed: {', '.join(allowed)})")
     if args.json not in (None, "-"):
         raise InputError(f"--json {args.json!r}: only '-' is allowed (the files go to --out)")
-    if not os.path.isdir(args.out):
-        raise InputError(f"--out {args.out!r} is not an existing directory")
-    check_output_target(os.path.join(args.out, "tuned_gains.json"), "--out")
+    check_output_set(args.out, TABLE_FILES, "--out")  # a directory; no special or read-only file in the set
     for c in controllers:  # validates substeps/rtol too
         loop_config(scenario, c, args.mode, args.integrator, args.substeps, args.rtol, 1e-10)
     return {"scenario": scenario, "controllers": controllers, "extra": extra}
@@ -114,10 +119,20 @@ def gain_set(scenario: Scenario, cfg: LoopConfig, label: str, gains: list[float]
     ctrl = cfg.controller
     g = gains_from_vector(ctrl, gains)
     r = simulate(scenario, ctrl, g, cfg.mode, cfg.integrator, substeps=cfg.substeps, rtol=cfg.rtol, atol=cfg.atol)
-    rho = loop_spectral_radius(scenario, ctrl, gains, cfg.substeps)
+    rho = spectral_radius_or_none(scenario, ctrl, gains, cfg.substeps)
     return {"controller": ctrl, "label": label, "gains": gains_dict(g), "mae_mm": r.metrics.mae_mm,
             "steady_mae_mm": r.metrics.steady_mae_mm, "lag_ms": r.metrics.lag_ms, "status": r.status,
             "stop_time_s": r.domain.stop_time_s, "spectral_radius": rho}
+
+
+def spectral_radius_or_none(scenario: Scenario, ctrl: str, gains, substeps: int) -> float | None:
+    """The sampled loop's spectral radius, or None where the linearisation is not finite (e.g. the
+    paper's gains on beta = 1e300: the Jacobian overflows; the run itself reports ``diverged``)."""
+    try:
+        rho = loop_spectral_radius(scenario, ctrl, gains, substeps)
+    except (np.linalg.LinAlgError, RuntimeError, FloatingPointError):
+        return None
+    return rho if np.isfinite(rho) else None
 
 
 def run(args, prep, log) -> dict:

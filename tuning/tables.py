@@ -8,9 +8,8 @@ from __future__ import annotations
 
 import csv
 import io
-import os
 
-from ehss_sym.io import json_text, write_atomic
+from ehss_sym.io import json_text, write_output_set
 
 SUMMARY_FIELDS = (("mae_mm", "MAE [mm]"), ("steady_mae_mm", "steady MAE [mm]"), ("lag_ms", "lag [ms]"),
                   ("spectral_radius", "spectral radius"), ("status", "status"), ("stop_time_s", "stop time [s]"))
@@ -73,17 +72,17 @@ def latex_text(report: dict) -> str:
     return "\n".join(lines)
 
 
+TABLE_FILES: tuple[str, ...] = ("tuned_gains.json", "tuned_gains.csv", "tuned_gains.md", "tuned_gains.tex")
+"""The one output set of a tuning run (replaced together by ``write_tables``)."""
+
+
+def table_texts(report: dict) -> dict[str, str]:
+    """The four files' texts (name -> text), all built in memory."""
+    texts = (json_text(report), csv_text(report), markdown_text(report), latex_text(report))
+    return dict(zip(TABLE_FILES, texts))
+
+
 def write_tables(report: dict, out_dir: str) -> list[str]:
-    """Write the four files into ``out_dir``; all texts are built before the first file is replaced."""
-    texts = {
-        "tuned_gains.json": json_text(report),
-        "tuned_gains.csv": csv_text(report),
-        "tuned_gains.md": markdown_text(report),
-        "tuned_gains.tex": latex_text(report),
-    }
-    paths = []
-    for name, text in texts.items():
-        path = os.path.join(out_dir, name)
-        write_atomic(path, text)
-        paths.append(path)
-    return paths
+    """Write the four files into ``out_dir`` as ONE set (``ehss_sym.io.write_output_set``): every text
+    is built first, then all four are replaced together under the directory's lock."""
+    return write_output_set(out_dir, table_texts(report))
