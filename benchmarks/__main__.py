@@ -13,7 +13,6 @@ default of single rk simulations (4 steps per sample; the tuning uses 8). Nothin
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -231,14 +230,49 @@ def markdown(res: dict) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.splitlines()[0])
-    p.add_argument("--out", default="results", help="output directory (default: results/)")
-    p.add_argument("--repeat", type=int, default=21, help="repeats of each fast timing (median)")
-    p.add_argument("--scipy-repeat", type=int, default=3, help="repeats of each scipy loop timing (median)")
-    p.add_argument("--no-tune", action="store_true", help="skip (e), the tuning command")
-    args = p.parse_args(argv)
+OUTPUTS = ("benchmarks.json", "benchmarks.md")
+"""The one output set of the benchmarks (replaced together, ``ehss_sym.io.write_output_set``)."""
 
+
+def build_parser():
+    from ehss_sym.cli import MAX_REPEAT, int_in
+    from ehss_sym.io import OneLineArgumentParser
+
+    p = OneLineArgumentParser(prog="benchmarks", usage="python -m benchmarks [--out DIR] [--repeat N] "
+                              "[--scipy-repeat N] [--no-tune]", description=__doc__.splitlines()[0],
+                              allow_abbrev=False,
+                              epilog="exit status: 0 done; 2 bad input (one line, checked before any work, nothing "
+                                     "written); 1 internal failure; 130 interrupted (nothing written).")
+    p.add_argument("--out", default="results", metavar="DIR",
+                   help="output directory, must exist (default: results/)")
+    p.add_argument("--repeat", type=int_in(1, MAX_REPEAT), default=21, metavar="N",
+                   help=f"repeats of each fast timing (median), 1 .. {MAX_REPEAT} (default 21)")
+    p.add_argument("--scipy-repeat", type=int_in(1, MAX_REPEAT), default=3, metavar="N",
+                   help=f"repeats of each scipy loop timing (median), 1 .. {MAX_REPEAT} (default 3)")
+    p.add_argument("--no-tune", action="store_true", help="skip (e), the tuning command")
+    return p
+
+
+def main(argv=None) -> int:
+    from ehss_sym.cli import debug_enabled
+    from ehss_sym.io import check_output_set, run_guarded, write_output_set
+
+    args, status = build_parser().parse_or_status(argv)
+    if args is None:
+        return status
+
+    def body() -> None:
+        check_output_set(args.out, OUTPUTS, "--out")  # before any work (48 s of timing otherwise)
+        res = measure(args)
+        text = markdown(res)
+        write_output_set(args.out, {"benchmarks.json": json.dumps(res, indent=2, sort_keys=True) + "\n",
+                                    "benchmarks.md": text})
+        print(text)
+
+    return run_guarded("benchmarks", body, debug_enabled())
+
+
+def measure(args) -> dict:
     def log(msg):
         print(msg, flush=True)
 
@@ -262,11 +296,7 @@ def main(argv=None) -> int:
                              "headline_substeps": 1, "suffix_substeps4": "rk simulation default, 4 RK4 steps per sample (tuning uses 8)",
                              "pd_gains": PD_GAINS, "adrc_gains": ADRC_GAINS,
                              "scipy_loop": f"RK45 rtol={scipy_loop.RTOL:g} atol={scipy_loop.ATOL}"}}
-    os.makedirs(args.out, exist_ok=True)
-    Path(args.out, "benchmarks.json").write_text(json.dumps(res, indent=2, sort_keys=True) + "\n")
-    Path(args.out, "benchmarks.md").write_text(markdown(res))
-    print(markdown(res))
-    return 0
+    return res
 
 
 if __name__ == "__main__":

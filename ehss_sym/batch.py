@@ -74,11 +74,10 @@ _POOL: dict[int, object] = {}
 
 def _pool(workers: int):
     """A persistent pool of forked worker processes (created on first use, reused)."""
-    import concurrent.futures
-    import multiprocessing
-
     if workers not in _POOL:
-        _POOL[workers] = concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"))
+        from .io import worker_pool  # Ctrl-C: workers are quiet and terminated, the parent says one line
+
+        _POOL[workers] = worker_pool(workers, _POOL)
     return _POOL[workers]
 
 

@@ -29,7 +29,7 @@ from .gains import CONTROLLERS, GAIN_NAMES, default_gains, gains_dict, parse_gai
 from .controllers import MODES
 from .integrators import DEFAULT_RTOL, DEFAULT_SUBSTEPS, INTEGRATORS, SIMULATE_INTEGRATOR
 from .io import (OneLineArgumentParser, atomic_target, captured_output, interrupt_message, json_text, one_line,
-                 output_kind, terminate_as_interrupt, write_atomic)
+                 output_kind, run_interrupt_cleanups, terminate_as_interrupt, write_atomic)
 from .scenario import PRESETS, load_scenario
 
 PROG = "simulate"
@@ -53,8 +53,9 @@ near 300 MB (``--horizon 1e9`` used to reach 6.8 GB before a MemoryError)."""
 MAX_TUNING_SAMPLES = 100_000
 """Samples of a tuning run at most (100 s at 1 kHz): the compiled kernel embeds y_d(t_k) of every
 sample in its C source, and every start simulates the horizon many times."""
-MAX_RK_STEPS = 100_000_000
-"""N x substeps at most for one rk run (~1e8 RK4 steps is minutes of CPU)."""
+MAX_RK_STEPS = 20_000_000
+"""N x substeps at most for one rk run: 2e7 RK4 steps is ~20 s of CPU for one run (the paper's 5 s at
+8 substeps is 4e4); a tuning evaluates its horizon hundreds of times."""
 RTOL_MIN = 1e-15
 """Smallest CVODES relative tolerance accepted. Measured (paper scenario, atol 1e-10): 1e-16 still
 runs, 1e-17 and below fail at t = 0 (CVODES: tolerance too small); anything below ~5 machine epsilons
@@ -317,6 +318,7 @@ def main(argv: list[str] | None = None) -> int:
         _error("error", exc)
         return 2
     except KeyboardInterrupt as exc:
+        run_interrupt_cleanups()
         _error("error", interrupt_message(exc))
         return 130
     except Exception as exc:  # noqa: BLE001 - the command's last line of defence

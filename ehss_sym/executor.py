@@ -45,12 +45,10 @@ class LocalExecutor:
         self.workers = workers
 
     def _pool(self):
-        import concurrent.futures
-        import multiprocessing
-
         if self.workers not in _POOLS:
-            _POOLS[self.workers] = concurrent.futures.ProcessPoolExecutor(
-                self.workers, mp_context=multiprocessing.get_context("fork"))
+            from .io import worker_pool  # Ctrl-C: workers are quiet and terminated, the parent says one line
+
+            _POOLS[self.workers] = worker_pool(self.workers, _POOLS)
         return _POOLS[self.workers]
 
     def map(self, fn, items) -> list:

@@ -11,7 +11,8 @@
 - :class:`OneLineArgumentParser`: argparse whose errors are ONE line on stderr, exit status 2;
 - :func:`run_guarded`: a command's body with its exit status (0, 1, 2, 130; SIGTERM as SIGINT);
 - :func:`captured_output`: swallow what native code (CasADi, SUNDIALS) prints during a call;
-- :func:`ignore_interrupts`: initializer of worker processes (the parent handles Ctrl-C);
+- :func:`worker_pool`: forked workers that ignore Ctrl-C and are terminated when the command is
+  interrupted (the parent alone reports it, in one line);
 - :func:`one_line`: squeeze a message onto a single line.
 
 Decisions (docs/GUARANTEES.md):
@@ -49,8 +50,8 @@ except ImportError:  # not POSIX: no lock (documented)
     fcntl = None
 
 __all__ = ["LOCK_WAIT_S", "OneLineArgumentParser", "atomic_target", "captured_output", "check_output_set",
-           "deferred_signals", "ignore_interrupts", "json_text", "one_line", "output_kind", "output_lock",
-           "run_guarded", "terminate_as_interrupt", "write_atomic", "write_json_atomic", "write_output_set"]
+           "deferred_signals", "ignore_interrupts", "on_interrupt", "json_text", "one_line", "output_kind", "output_lock",
+           "run_guarded", "run_interrupt_cleanups", "terminate_as_interrupt", "worker_pool", "write_atomic", "write_json_atomic", "write_output_set"]
 
 LOCK_WAIT_S = 120.0
 """Seconds a command waits for another run to finish replacing its set in the same directory."""
@@ -533,6 +534,46 @@ def ignore_interrupts() -> None:
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
+_ON_INTERRUPT: list = []
+"""Cleanups run by :func:`run_guarded` on Ctrl-C/SIGTERM before it reports (e.g. kill worker pools)."""
+
+
+def on_interrupt(fn):
+    """Register ``fn()`` to run when a command is interrupted (before its one-line message)."""
+    _ON_INTERRUPT.append(fn)
+    return fn
+
+
+def run_interrupt_cleanups() -> None:
+    """Run (and forget) the registered cleanups; their own failures are ignored."""
+    while _ON_INTERRUPT:
+        fn = _ON_INTERRUPT.pop()
+        with contextlib.suppress(Exception):
+            fn()
+
+
+def worker_pool(workers: int, registry: dict | None = None):
+    """A ``ProcessPoolExecutor`` of ``workers`` forked processes that ignore SIGINT
+    (:func:`ignore_interrupts`); on an interrupt of the command its workers are terminated at once
+    (a chunk is one long C call that no signal would cut short) and it is dropped from ``registry``."""
+    import concurrent.futures
+    import multiprocessing
+
+    pool = concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"),
+                                                  initializer=ignore_interrupts)
+
+    def terminate() -> None:
+        if registry is not None and registry.get(workers) is pool:
+            del registry[workers]
+        for proc in list((getattr(pool, "_processes", None) or {}).values()):
+            with contextlib.suppress(Exception):
+                proc.terminate()
+        pool.shutdown(wait=False, cancel_futures=True)
+
+    on_interrupt(terminate)
+    return pool
+
+
 def interrupt_message(exc: BaseException, interrupted: str = "interrupted") -> str:
     """``interrupted`` for Ctrl-C, ``terminated (SIGTERM)`` plus the rest of it for SIGTERM."""
     if isinstance(exc, Terminated):
@@ -558,6 +599,7 @@ def run_guarded(prog: str, body, debug: bool = False, interrupted: str = "interr
         print(f"{prog}: error: {one_line(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as exc:
+        run_interrupt_cleanups()
         print(f"{prog}: error: {interrupt_message(exc, interrupted)}", file=sys.stderr)
         return 130
     except Exception as exc:  # noqa: BLE001 - the command's last line of defence

@@ -3,15 +3,25 @@
 Regenerates ``REPORT.md``, ``verification.json`` (every number of the report) and the figures
 under ``figures/`` in ``--out`` (default ``results/``). It reuses ``tuned_gains.json`` there when
 its settings match (scenario ``paper``, sampled, rk, the same horizon), otherwise it runs the
-tuning itself (``tuning.optimize``). ``--quick`` uses a 1 s horizon and small grids (smoke
-tests). Exit status: 0 done; 2 bad input (one line, nothing written); 1 internal failure.
+tuning itself (``tuning.optimize``, into a private directory) and adds ``tuned_gains.*`` to its
+outputs. ``--quick`` uses a 1 s horizon and small grids (smoke tests) and, unless ``--out`` is
+given, writes into a new temporary directory (never over ``results/``).
+
+All outputs are ONE set (``ehss_sym.io.write_output_set``): figures are rendered to bytes, the
+report and JSON built, and only then is everything replaced together under the directory's lock.
+An interrupt (Ctrl-C or SIGTERM) at any stage exits 130 with one line and leaves the previous set
+as it was. Exit status: 0 done; 2 bad input (one line, nothing written: includes a corrupt,
+truncated or incomplete ``tuned_gains.json``); 1 internal failure; 130 interrupted.
 """
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import math
 import os
 import platform
+import tempfile
 import time
 
 import casadi
@@ -21,12 +31,14 @@ from ehss_sym.batch import batch_metrics
 from ehss_sym.cli import debug_enabled
 from ehss_sym.errors import InputError
 from ehss_sym.gains import ADRCGains, PDGains, gains_dict, make_gains
-from ehss_sym.io import OneLineArgumentParser, json_text, run_guarded, write_atomic
+from ehss_sym.gains import CONTROLLERS
+from ehss_sym.io import OneLineArgumentParser, Terminated, check_output_set, json_text, run_guarded, write_output_set
 from ehss_sym.linearize import loop_spectral_radius
 from ehss_sym.scenario import preset
 from ehss_sym.simulation import simulate
 
 from . import figures, optimize
+from .tables import TABLE_FILES
 from .bandwidth import adrc_from_bandwidths, bandwidths_of
 from .limits import stroke_bound_closed_form, stroke_bound_samples
 from .table2 import b0_scan, plant_input_gains, table2_runs
@@ -50,9 +62,14 @@ EXPLANATORY = ("reduced", "long-stroke")
 def build_parser() -> OneLineArgumentParser:
     p = OneLineArgumentParser(prog=PROG, usage="python -m tuning.verify [--quick] [--out DIR] [--quiet]",
                               allow_abbrev=False,
-                              description="Check the paper's claims on the model of SPEC.md and write the report.")
-    p.add_argument("--quick", action="store_true", help="1 s horizon, small grids (smoke test)")
-    p.add_argument("--out", default="results", metavar="DIR", help="output directory (default: results/)")
+                              description="Check the paper's claims on the model of SPEC.md and write the report.",
+                              epilog="exit status: 0 done; 2 bad input (one line, nothing written); 1 internal "
+                                     "failure; 130 interrupted (Ctrl-C or SIGTERM; nothing replaced).")
+    p.add_argument("--quick", action="store_true",
+                   help="1 s horizon, small grids (smoke test); without --out it writes into a new temporary "
+                        "directory, never over results/")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="output directory, must exist (default: results/; with --quick a new temporary one)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     return p
 
@@ -86,23 +103,91 @@ def gain_set_runs(sc, sets: dict) -> tuple[dict, dict]:
     return numbers, results
 
 
-def load_tuned(out: str, horizon: float, quick: bool, quiet: bool, log) -> dict:
-    path = os.path.join(out, "tuned_gains.json")
+FIGURES = ("fig4_eso.png", "fig5_tracking.png", "fig6_error.png", "landscape.png") + tuple(
+    f"{name}_fig5_tracking.png" for name in EXPLANATORY)
+"""The figures of the report (under ``figures/``)."""
+OUTPUTS = ("REPORT.md", "verification.json") + tuple(f"figures/{f}" for f in FIGURES)
+"""verify's own output set (plus ``tuned_gains.*`` when it tuned)."""
+
+
+def _bad_report(path: str, why: str) -> InputError:
+    return InputError(f"{path!r} is not a usable tuning report ({why}): remove it or regenerate it with "
+                      "python -m tuning.optimize --out DIR")
+
+
+def read_tuning_report(path: str) -> dict:
+    """The tuning report at ``path``, checked; InputError (one line) if it is corrupt, truncated or
+    incomplete (not UTF-8, not JSON, missing ``settings``/``gain_sets``, malformed gain sets)."""
+    try:
+        with open(path, "rb") as fh:
+            raw = fh.read()
+    except OSError as exc:
+        raise InputError(f"{path!r} cannot be read: {exc.strerror or exc}") from None
+    try:
+        report = json.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise _bad_report(path, "not UTF-8 text") from None
+    except json.JSONDecodeError as exc:
+        raise _bad_report(path, f"not valid JSON: {exc.msg} at line {exc.lineno}") from None
+    if not isinstance(report, dict) or not isinstance(report.get("settings"), dict) \
+            or not isinstance(report.get("gain_sets"), list):
+        raise _bad_report(path, "no 'settings' object or 'gain_sets' list")
+    for k, entry in enumerate(report["gain_sets"]):
+        if not isinstance(entry, dict) or entry.get("controller") not in CONTROLLERS \
+                or not isinstance(entry.get("label"), str) or not isinstance(entry.get("gains"), dict):
+            raise _bad_report(path, f"gain set {k} lacks a controller, label or gains")
+        try:
+            make_gains(entry["controller"], entry["gains"])
+        except (InputError, TypeError) as exc:
+            raise _bad_report(path, f"gain set {k}: {exc}") from None
+    return report
+
+
+def tuned_report_matches(report: dict, horizon: float) -> bool:
+    """True when ``report`` was tuned with the settings verify needs (paper, sampled, rk, horizon, both)."""
     want = {"scenario": "paper", "mode": "sampled", "integrator": "rk", "horizon_s": horizon}
+    settings = report["settings"]
+    have = {k: settings.get(k) for k in want}
+    controllers = settings.get("controllers")
+    return have == want and isinstance(controllers, list) and set(map(str, controllers)) == {"pd", "adrc"}
+
+
+def run_tuning(horizon: float, quick: bool, quiet: bool) -> tuple[dict, dict[str, bytes]]:
+    """Run ``tuning.optimize`` into a private directory; return its report and its four files.
+
+    Its one-line error becomes this command's (InputError, KeyboardInterrupt or RuntimeError), so
+    verify prints one line and the right exit status (130 for an interrupt)."""
+    with tempfile.TemporaryDirectory(prefix="ehss_verify_tune_") as d:
+        argv = ["--out", d, "--horizon", str(horizon)] + (["--starts", "2", "--max-iter", "20"] if quick else [])
+        err = io.StringIO()
+        with contextlib.redirect_stderr(err):
+            code = optimize.main(argv + (["--quiet"] if quiet else []))
+        message = next((ln for ln in err.getvalue().splitlines() if ln.startswith(optimize.PROG + ":")), "")
+        detail = message.split(": ", 2)[-1] if message else f"exit status {code}"
+        if code == 130:
+            raise (Terminated if "SIGTERM" in message else KeyboardInterrupt)()
+        if code == 2:
+            raise InputError(f"tuning: {detail}")
+        if code != 0:
+            raise RuntimeError(f"tuning failed: {detail}")
+        files = {name: open(os.path.join(d, name), "rb").read() for name in TABLE_FILES}
+    return read_tuning_report_text(files["tuned_gains.json"]), files
+
+
+def read_tuning_report_text(data: bytes) -> dict:
+    return json.loads(data.decode("utf-8"))
+
+
+def load_tuned(out: str, horizon: float, quick: bool, quiet: bool, log) -> tuple[dict, dict[str, bytes]]:
+    """(tuning report, new tuned_gains files or {}): reuse ``out/tuned_gains.json`` if it matches."""
+    path = os.path.join(out, "tuned_gains.json")
     if os.path.isfile(path):
-        with open(path, encoding="utf-8") as fh:
-            report = json.load(fh)
-        have = {k: report.get("settings", {}).get(k) for k in want}
-        if have == want and set(report["settings"].get("controllers", [])) == {"pd", "adrc"}:
-            log(f"reusing {path} (settings {want})")
-            return report
-        log(f"{path} has settings {have}, not {want}: tuning again")
-    argv = ["--out", out, "--horizon", str(horizon)] + (["--starts", "2", "--max-iter", "20"] if quick else [])
-    code = optimize.main(argv + (["--quiet"] if quiet else []))
-    if code != 0:
-        raise RuntimeError(f"tuning failed with exit status {code}")
-    with open(path, encoding="utf-8") as fh:
-        return json.load(fh)
+        report = read_tuning_report(path)
+        if tuned_report_matches(report, horizon):
+            log(f"reusing {path}")
+            return report, {}
+        log(f"{path} has other settings than scenario paper, sampled, rk, T = {horizon:g} s, both: tuning again")
+    return run_tuning(horizon, quick, quiet)
 
 
 def tuned_gains(report: dict, controller: str):
@@ -292,7 +377,7 @@ def run(args, log) -> dict:
     t0 = time.perf_counter()
     horizon = 1.0 if args.quick else preset("paper").horizon
     sc = preset("paper").with_horizon(horizon)
-    tuned_report = load_tuned(args.out, horizon, args.quick, args.quiet, log)
+    tuned_report, tuned_files = load_tuned(args.out, horizon, args.quick, args.quiet, log)
     sets = {"PD paper": ("pd", PDGains()), "Table II": ("adrc", ADRCGains())}
     for ctrl, name in (("pd", "PD tuned"), ("adrc", "ADRC tuned")):
         g = tuned_gains(tuned_report, ctrl)
@@ -305,8 +390,8 @@ def run(args, log) -> dict:
     scan = b0_scan(sc, np.logspace(-2, 4, 7 if args.quick else 25))
     log("Ziegler-Nichols")
     zn = ziegler_nichols(sc)
-    fig_dir = os.path.join(args.out, "figures")
-    os.makedirs(fig_dir, exist_ok=True)
+    fig_tmp = tempfile.TemporaryDirectory(prefix="ehss_verify_figs_")  # rendered here, then read as bytes
+    fig_dir = fig_tmp.name
     log("landscape over (w_o, w_c)")
     w_o = np.logspace(1, 3.5, 4 if args.quick else 16)
     w_c = np.logspace(-1, 2, 4 if args.quick else 16)
@@ -352,7 +437,12 @@ def run(args, log) -> dict:
         "versions": {"python": platform.python_version(), "casadi": casadi.__version__, "numpy": np.__version__},
     }
     v["wall_time_s"] = round(time.perf_counter() - t0, 1)
-    return v
+    files: dict[str, bytes] = dict(tuned_files)
+    with fig_tmp:
+        for name in figs:
+            with open(os.path.join(fig_dir, name), "rb") as fh:
+                files[f"figures/{name}"] = fh.read()
+    return v, files
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -365,15 +455,20 @@ def main(argv: list[str] | None = None) -> int:
             print(msg, flush=True)
 
     def body() -> None:
-        if not os.path.isdir(args.out):
-            raise InputError(f"--out {args.out!r} is not an existing directory")
-        if not os.access(args.out, os.W_OK | os.X_OK):
-            raise InputError(f"--out {args.out!r} is not writable")
-        v = run(args, log)
-        report, data = render_report(v), json_text(v)  # both built before either file is replaced
-        write_atomic(os.path.join(args.out, "verification.json"), data)
-        write_atomic(os.path.join(args.out, "REPORT.md"), report)
-        log(f"wrote {os.path.join(args.out, 'REPORT.md')}, verification.json and {len(v['figures'])} figures")
+        if args.out is None:
+            args.out = tempfile.mkdtemp(prefix="ehss_verify_quick_") if args.quick else "results"
+            if args.quick:
+                log(f"--quick without --out: writing into {args.out}")
+        check_output_set(args.out, OUTPUTS + TABLE_FILES, "--out")  # before any work
+        tuned_path = os.path.join(args.out, "tuned_gains.json")
+        if os.path.isfile(tuned_path):
+            read_tuning_report(tuned_path)  # a corrupt one is bad input, found before any work
+        v, files = run(args, log)
+        files["REPORT.md"] = render_report(v)
+        files["verification.json"] = json_text(v)
+        write_output_set(args.out, files)
+        log(f"wrote {os.path.join(args.out, 'REPORT.md')}, verification.json and {len(v['figures'])} figures"
+            + (", tuned_gains.*" if "tuned_gains.json" in files else ""))
 
     return run_guarded(PROG, body, debug_enabled())
 
