@@ -76,7 +76,7 @@ MAX_REPEAT = 10_000
 
 def int_in(low: int, high: int, what: str = "integer"):
     """An argparse type: an integer ``low <= n <= high`` (messages name the allowed range)."""
-    allowed = f"allowed: {what}s {low} .. {high}"
+    allowed = f"allowed: {what}s >= {low} and <= {high}"
 
     def parse(text: str) -> int:
         try:
@@ -129,7 +129,7 @@ def _positive_float(what: str):
 
 
 substeps_type = int_in(1, MAX_SUBSTEPS)
-"""``--substeps``: 1 .. MAX_SUBSTEPS."""
+"""``--substeps``: 1 <= n <= MAX_SUBSTEPS."""
 rtol_type = float_in(RTOL_MIN, RTOL_MAX, "number", low_open=False)
 """``--rtol``: RTOL_MIN .. RTOL_MAX."""
 seed_type = int_in(0, SEED_MAX)
@@ -188,7 +188,7 @@ def build_parser() -> OneLineArgumentParser:
                              f"(default {DEFAULT_SUBSTEPS}), about 5x faster but off by mm where a pressure "
                              f"rides Ps or Pr (default: {SIMULATE_INTEGRATOR})")
     parser.add_argument("--substeps", type=substeps_type, default=DEFAULT_SUBSTEPS, metavar="N",
-                        help=f"RK4 steps per sample, an integer 1 .. {MAX_SUBSTEPS} (rk only; default "
+                        help=f"RK4 steps per sample, an integer >= 1 and <= {MAX_SUBSTEPS} (rk only; default "
                              f"{DEFAULT_SUBSTEPS})")
     parser.add_argument("--rtol", type=rtol_type, default=DEFAULT_RTOL, metavar="X",
                         help=f"CVODES relative tolerance, {RTOL_MIN:g} .. {RTOL_MAX:g} (cvodes only; default "

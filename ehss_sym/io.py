@@ -565,9 +565,15 @@ def worker_pool(workers: int, registry: dict | None = None):
     def terminate() -> None:
         if registry is not None and registry.get(workers) is pool:
             del registry[workers]
-        for proc in list((getattr(pool, "_processes", None) or {}).values()):
+        procs = list((getattr(pool, "_processes", None) or {}).values())
+        for proc in procs:
             with contextlib.suppress(Exception):
                 proc.terminate()
+        for proc in procs:  # a worker stuck before its initializer (fork beside threads) gets SIGKILL
+            with contextlib.suppress(Exception):
+                proc.join(1.0)
+                if proc.exitcode is None:
+                    proc.kill()
         pool.shutdown(wait=False, cancel_futures=True)
 
     on_interrupt(terminate)

@@ -606,10 +606,10 @@ def test_optimize_where_the_paper_gains_blow_up_reports_and_exits_0(tmp_path, ca
 
 
 @pytest.mark.parametrize("argv, words", [
-    (["--seed", "-1"], ["--seed", "0 .. 4294967295"]),
+    (["--seed", "-1"], ["--seed", ">= 0 and <= 4294967295"]),
     (["--seed", str(2**32)], ["--seed"]),
     (["--seed", "1.5"], ["--seed", "not an integer"]),
-    (["--substeps", "99999999999999999999"], ["--substeps", "1 .. 1000"]),
+    (["--substeps", "99999999999999999999"], ["--substeps", "<= 1000"]),
     (["--max-iter", "0"], ["--max-iter"]),
     (["--max-iter", "10001"], ["--max-iter", "10000"]),
     (["--starts", "100000"], ["--starts"]),
@@ -693,14 +693,16 @@ def test_pool_workers_ignore_sigint():
 
     from ehss_sym.executor import _POOLS
 
-    assert LocalExecutor(2).map(_sigint_of_worker, [0, 1, 2]) == [True] * 3
-    assert list(batch._pool(2).map(_sigint_of_worker, [0, 1])) == [True, True]
-    procs = [p for pool in (_POOLS[2], batch._POOL[2]) for p in pool._processes.values()]
+    n = 3  # pools of their own (not the ones other tests keep)
+    assert n not in _POOLS and n not in batch._POOL
+    assert LocalExecutor(n).map(_sigint_of_worker, range(4)) == [True] * 4
+    assert list(batch._pool(n).map(_sigint_of_worker, range(3))) == [True] * 3
+    procs = [p for pool in (_POOLS[n], batch._POOL[n]) for p in pool._processes.values()]
     eio.run_interrupt_cleanups()  # what run_guarded does on Ctrl-C: the workers are terminated, pools dropped
     for p in procs:
         p.join(10)
-        assert p.exitcode is not None
-    assert 2 not in _POOLS and 2 not in batch._POOL
+        assert p.exitcode in (-signal.SIGTERM, -signal.SIGKILL)
+    assert n not in _POOLS and n not in batch._POOL
 
 
 BATCH_SCRIPT = """
@@ -775,7 +777,7 @@ def test_batch_accepts_every_form_simulate_accepts():
 # ============================================================ 9. unbounded inputs, BOM
 
 @pytest.mark.parametrize("argv, words", [
-    (["--substeps", "99999999999999999999"], ["--substeps", "1 .. 1000"]),
+    (["--substeps", "99999999999999999999"], ["--substeps", "<= 1000"]),
     (["--horizon", "1e9"], ["samples", "at most 200000"]),
     (["--rtol", "1e-30"], ["--rtol", "1e-15"]),
     (["--rtol", "1e-16"], ["--rtol"]),
