@@ -22,7 +22,6 @@ import os
 import sys
 import time
 import traceback
-from pathlib import Path
 
 from .errors import InputError
 from .gains import CONTROLLERS, GAIN_NAMES, default_gains, gains_dict, parse_gains

@@ -5,7 +5,7 @@ The Python API for notebooks and the engine of ``python -m ehss_sym.simulate``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, is_dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 

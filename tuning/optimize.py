@@ -94,8 +94,6 @@ def free_gains(controller: str, extra: list[str]) -> tuple[str, ...]:
 
 
 def prepare(args) -> dict:
-    import os
-
     scenario = load_scenario(args.scenario)
     if args.horizon is not None:
         scenario = scenario.with_horizon(args.horizon)
