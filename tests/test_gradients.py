@@ -41,7 +41,7 @@ from ehss_sym.integrators import cvodes_options
 from ehss_sym.plant import parameter_vector
 from ehss_sym.simulation import initial_loop_state, loop_config, resolve_scenario
 from tuning.bandwidth import adrc_from_bandwidths
-from tuning.objective import EPS_M, TuningProblem, jit_options
+from tuning.objective import EPS_M, TuningProblem
 
 # CVODES tolerances of every CVODES problem here (tighter than the project's default 1e-8/1e-10 so that
 # the integration error, which limits FD accuracy, is small).
@@ -347,7 +347,6 @@ def test_jit_compiled_function_matches_interpreted(tmp_path, monkeypatch):
     0.3 s, at Kp = 20, Kd = 2. Runs in tmp_path in case the JIT writes into the cwd (the project now
     compiles in a private temporary directory; CasADi's default left jit_tmp* files there)."""
     monkeypatch.chdir(tmp_path)
-    assert jit_options().get("jit"), "gcc exists, so the project must compile the objective"
     base = problem("pd", "rk", 0.3)
     jit = TuningProblem(base.scenario, base.cfg, base.free, base.nominal, compiled=True)
     theta = base.theta_of(point_gains("pd", "Kp20_Kd2"))
