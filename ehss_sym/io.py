@@ -574,7 +574,7 @@ def worker_pool(workers: int, registry: dict | None = None):
                 proc.join(1.0)
                 if proc.exitcode is None:
                     proc.kill()
-        pool.shutdown(wait=False, cancel_futures=True)
+        pool.shutdown(wait=True, cancel_futures=True)  # all workers are dead: returns at once
 
     on_interrupt(terminate)
     return pool
