@@ -50,7 +50,7 @@ except ImportError:  # not POSIX: no lock (documented)
     fcntl = None
 
 __all__ = ["LOCK_WAIT_S", "OneLineArgumentParser", "atomic_target", "captured_output", "check_output_set",
-           "deferred_signals", "ignore_interrupts", "on_interrupt", "json_text", "one_line", "output_kind", "output_lock",
+           "deferred_signals", "figure_bytes", "ignore_interrupts", "on_interrupt", "json_text", "one_line", "output_kind", "output_lock",
            "run_guarded", "run_interrupt_cleanups", "terminate_as_interrupt", "worker_pool", "write_atomic", "write_json_atomic", "write_output_set"]
 
 LOCK_WAIT_S = 120.0
@@ -433,6 +433,14 @@ def write_output_set(out_dir: str | os.PathLike, files: dict[str, str | bytes], 
         for d in stage_dirs.values():
             shutil.rmtree(d, ignore_errors=True)
     return [target for _, target in staged]
+
+
+def figure_bytes(fig, fmt: str = "png", **savefig_kwargs) -> bytes:
+    """A matplotlib figure rendered to bytes (for :func:`write_output_set`), e.g.
+    ``files["figures/x.png"] = figure_bytes(fig, dpi=110)``."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format=fmt, **savefig_kwargs)
+    return buf.getvalue()
 
 
 # --------------------------------------------------------------------------- captured output

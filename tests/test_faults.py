@@ -312,6 +312,14 @@ def test_two_concurrent_processes_never_leave_a_mixed_set(tmp_path):
     assert_no_debris(tmp_path)
 
 
+def test_figure_bytes_is_a_png():
+    from matplotlib.figure import Figure
+
+    fig = Figure()
+    fig.subplots().plot([0, 1], [1, 0])
+    assert eio.figure_bytes(fig, dpi=50)[:8] == b"\x89PNG\r\n\x1a\n"
+
+
 def test_stale_staging_directories_of_killed_runs_are_removed(tmp_path):
     stale = tmp_path / (eio.STAGE_PREFIX + "killed")
     fresh = tmp_path / (eio.STAGE_PREFIX + "running")
