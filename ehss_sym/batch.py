@@ -22,7 +22,7 @@ from .closedloop import LoopConfig
 from .errors import InputError
 from .executor import default_workers, get_executor
 from .fastpath import METRIC_NAMES, KernelSpec, kernel, structural_scenario
-from .gains import GAIN_NAMES, check_controller, gains_vector
+from .gains import GAIN_NAMES, check_controller, gain_matrix, gains_vector
 from .integrators import DEFAULT_SUBSTEPS
 from .plant import P_NAMES, parameter_vector
 from .scenario import Scenario
@@ -146,15 +146,13 @@ def batch_metrics(scenario="paper", controller: str = "pd", gains=None, mode: st
     one gain row for all of them; evaluated by the ``param_input`` kernel (one compile for all).
     ``executor``: what maps the chunks (default ``ehss_sym.executor.get_executor(threads)``).
     """
+    # --- input validation (the same rules as simulate: ehss_sym.gains.gain_matrix) ---
     check_controller(controller)
     sc = resolve_scenario(scenario, horizon)
-    rows = [gains_vector(g) if not isinstance(g, (list, tuple, np.ndarray)) else list(g) for g in gains]
-    G = np.asarray(rows, float)
-    ng = len(GAIN_NAMES[controller])
-    if G.ndim != 2 or G.shape[1] != ng or len(G) == 0:
-        raise InputError(f"gains must be a non-empty list of {ng}-vectors for {controller}, got shape {G.shape}")
-    if not np.all(np.isfinite(G)):
-        raise InputError("every gain must be finite")
+    G = gain_matrix(controller, gains)
+    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, (int, np.integer))
+                                or threads < 1):
+        raise InputError(f"threads must be an integer >= 1 or None (all cores), got {threads!r}")
     members = None
     if plants is not None:
         members = [resolve_scenario(m, horizon) for m in plants]
@@ -169,6 +167,7 @@ def batch_metrics(scenario="paper", controller: str = "pd", gains=None, mode: st
             G = np.repeat(G, len(members), axis=0)
         elif len(G) != len(members):
             raise InputError(f"{len(G)} gain rows for {len(members)} plants (allowed: one row, or one per plant)")
+    # --- end of input validation ---
     if cfg is None:
         cfg = loop_config(sc, controller, mode, "rk", substeps)
     spec = KernelSpec(sc, cfg, "metrics", param_input=members is not None)

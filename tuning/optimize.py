@@ -29,11 +29,13 @@ import casadi
 import numpy as np
 import scipy
 
-from ehss_sym.cli import _positive_float, _positive_int, check_output_target, debug_enabled
+from ehss_sym.cli import (MAX_SUBSTEPS, MAX_TUNING_SAMPLES, SEED_MAX, _positive_float, _positive_int,
+                          check_run_size, debug_enabled, float_in, horizon_type, int_in, max_iter_type, seed_type,
+                          starts_type, substeps_type)
 from ehss_sym.controllers import MODES
 from ehss_sym.errors import InputError
 from ehss_sym.gains import CONTROLLERS, GAIN_NAMES, default_gains, gains_dict, gains_from_vector, gains_vector
-from ehss_sym.io import OneLineArgumentParser, json_text, run_guarded
+from ehss_sym.io import OneLineArgumentParser, check_output_set, json_text, run_guarded
 from ehss_sym.linearize import loop_spectral_radius
 from ehss_sym.margins import DesignMargins
 from ehss_sym.scenario import PRESETS, Scenario, load_scenario
@@ -43,7 +45,7 @@ from .limits import stroke_bound_closed_form
 from .objective import EPS_M
 from .problem import KS_RHO
 from .space import SearchSpace, parse_bounds
-from .tables import attach_limit_ratios, markdown_text, write_tables
+from .tables import TABLE_FILES, attach_limit_ratios, markdown_text, write_tables
 from .tuner import tune
 
 PROG = "optimize"
@@ -61,43 +63,14 @@ TUNING_SUBSTEPS = 8
 """RK4 steps per sample while tuning. Tuned loops ride the pressure bounds, where the valve term's
 sqrt has an unbounded derivative: with 4 substeps a longer search exploits the RK4 error (the
 winner then fails the 1e-4 CVODES check); 8 passes it on the paper scenario."""
-MAX_SUBSTEPS = 256
-MAX_RUNS = 64
 MAX_EVALS = 10**6
-MAX_ITER = 10**5
 
 
-def _margin_fraction(text: str) -> float:
-    import argparse
-    try:
-        v = float(text)
-    except ValueError:
-        v = float("nan")
-    if not math.isfinite(v) or not 0 <= v < 0.5:
-        raise argparse.ArgumentTypeError(f"{text!r} is not allowed (allowed: a fraction in [0, 0.5))")
-    return v
-
-
-def _nonneg_float(text: str) -> float:
-    import argparse
-    try:
-        v = float(text)
-    except ValueError:
-        v = float("nan")
-    if not math.isfinite(v) or v < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} is not allowed (allowed: a finite number >= 0)")
-    return v
-
-
-def _seed(text: str) -> int:
-    import argparse
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer (allowed: 0 <= seed < 2**32)") from None
-    if not 0 <= v < 2**32:
-        raise argparse.ArgumentTypeError(f"{v} is not allowed (allowed: 0 <= seed < 2**32)")
-    return v
+_margin_fraction = float_in(0.0, 0.49, "fraction", low_open=False)
+"""--pressure-margin: a fraction of Ps - Pr in [0, 0.49]."""
+_nonneg_float = float_in(0.0, 1e3, "number of mm", low_open=False)
+"""--stroke-margin [mm]: 0 .. 1000 (a margin past the stroke is refused by ``DesignMargins``)."""
+MAX_EVALS = 10**6
 
 
 def build_parser() -> OneLineArgumentParser:
@@ -116,18 +89,20 @@ def build_parser() -> OneLineArgumentParser:
     p.add_argument("--sets", default=",".join(SETS), metavar="LABEL,...",
                    help=f"gain sets to tune, among {', '.join(SETS)} (default: all; tuned_b0 is ADRC only)")
     p.add_argument("--mode", choices=MODES, default="sampled", help="R9 (default: sampled)")
-    p.add_argument("--substeps", type=_positive_int, default=TUNING_SUBSTEPS, metavar="N",
+    p.add_argument("--substeps", type=substeps_type, default=TUNING_SUBSTEPS, metavar="N",
                    help=f"RK4 steps per sample while tuning (default {TUNING_SUBSTEPS}, at most {MAX_SUBSTEPS}); "
                         "the winner is checked with CVODES at rtol 1e-10")
-    p.add_argument("--horizon", type=_positive_float("number of seconds"), default=None, metavar="SECONDS",
-                   help="simulated time [s], a whole number of samples (default: the scenario's)")
-    p.add_argument("--runs", "--starts", dest="runs", type=_positive_int, default=DEFAULT_RUNS, metavar="N",
+    p.add_argument("--horizon", type=horizon_type, default=None, metavar="SECONDS",
+                   help=f"simulated time [s], a whole number of samples, at most {MAX_TUNING_SAMPLES} samples "
+                        "(default: the scenario's)")
+    p.add_argument("--runs", "--starts", dest="runs", type=starts_type, default=DEFAULT_RUNS, metavar="N",
                    help=f"independent global runs per gain set (default {DEFAULT_RUNS}; robust sets use "
                         f"min(N, {ROBUST_RUNS}))")
-    p.add_argument("--evals", type=_positive_int, default=None, metavar="N",
+    p.add_argument("--evals", type=int_in(1, MAX_EVALS), default=None, metavar="N",
                    help="simulations per global run (default: PD 600, ADRC 4000)")
-    p.add_argument("--seed", type=_seed, default=0, help="seed of every randomised part (default 0)")
-    p.add_argument("--max-iter", type=_positive_int, default=DEFAULT_MAX_ITER, metavar="N",
+    p.add_argument("--seed", type=seed_type, default=0,
+                   help=f"seed of every randomised part, an integer 0 .. {SEED_MAX} (default 0)")
+    p.add_argument("--max-iter", type=max_iter_type, default=DEFAULT_MAX_ITER, metavar="N",
                    help=f"SLSQP iterations per answer, a hard limit (default {DEFAULT_MAX_ITER})")
     p.add_argument("--free", default="", metavar="NAME[,NAME]",
                    help="also tune these gains (ADRC's b0 is fixed at Table II's value unless freed)")
@@ -178,6 +153,7 @@ def prepare(args) -> dict:
         scenario = apply_overrides(scenario, parse_overrides(args.overrides))
     if args.horizon is not None:
         scenario = scenario.with_horizon(args.horizon)
+    check_run_size(scenario, args.integrator, args.substeps, MAX_TUNING_SAMPLES, "a tuning run")
     controllers = CONTROLLERS if args.controller == "both" else (args.controller,)
     extra = [n.strip() for n in args.free.split(",") if n.strip()]
     allowed = sorted({n for c in controllers for n in GAIN_NAMES[c]})
@@ -190,19 +166,10 @@ def prepare(args) -> dict:
             raise InputError(f"--sets: unknown gain set {s!r} (allowed: {', '.join(SETS)})")
     if not labels:
         raise InputError(f"--sets: name at least one gain set (allowed: {', '.join(SETS)})")
-    if args.substeps > MAX_SUBSTEPS:
-        raise InputError(f"--substeps {args.substeps} is too large (allowed: 1..{MAX_SUBSTEPS})")
-    if args.runs > MAX_RUNS:
-        raise InputError(f"--runs {args.runs} is too large (allowed: 1..{MAX_RUNS})")
-    if args.evals is not None and args.evals > MAX_EVALS:
-        raise InputError(f"--evals {args.evals} is too large (allowed: 1..{MAX_EVALS})")
-    if args.max_iter > MAX_ITER:
-        raise InputError(f"--max-iter {args.max_iter} is too large (allowed: 1..{MAX_ITER})")
+    check_run_size(scenario, "rk", args.substeps, MAX_TUNING_SAMPLES, "a tuning run")
     if args.json not in (None, "-"):
         raise InputError(f"--json {args.json!r}: only '-' is allowed (the files go to --out)")
-    if not os.path.isdir(args.out):
-        raise InputError(f"--out {args.out!r} is not an existing directory")
-    check_output_target(os.path.join(args.out, "tuned_gains.json"), "--out")
+    check_output_set(args.out, TABLE_FILES, "--out")  # a directory; no special or read-only file in the set
     margins = _margins(args)
     margins.stroke_limit(scenario.params)
     bounds = parse_bounds(args.bounds, controllers)
@@ -248,6 +215,16 @@ def _robust_members(scenario: Scenario, uset, seed: int):
     from .uncertainty import corners, sample
     check = corners(scenario, uset) + sample(scenario, uset, ROBUST_SAMPLES, seed)
     return (scenario,) + tuple(check)
+
+
+def spectral_radius_or_none(scenario: Scenario, ctrl: str, gains, substeps: int) -> float | None:
+    """The sampled loop's spectral radius, or None where the linearisation is not finite (e.g. the
+    paper's gains on beta = 1e300: the Jacobian overflows; the run itself reports ``diverged``)."""
+    try:
+        rho = loop_spectral_radius(scenario, ctrl, gains, substeps)
+    except (np.linalg.LinAlgError, RuntimeError, FloatingPointError):
+        return None
+    return rho if np.isfinite(rho) else None
 
 
 def run(args, prep, log) -> dict:
