@@ -339,8 +339,8 @@ def test_tuned_tables_are_one_set(tmp_path, monkeypatch):
     calls = []
     monkeypatch.setattr(tables, "write_output_set", lambda out, files: calls.append((out, sorted(files))) or [])
     report = {"settings": {"controllers": [], "scenario": "paper", "mode": "sampled", "integrator": "rk",
-                           "horizon_s": 1.0, "starts": 1, "seed": 0}, "stroke_bound_mm": 34.1, "flags": [],
-              "gain_sets": []}
+                           "substeps": 8, "horizon_s": 1.0, "runs": 1, "seed": 0, "sets": ["tuned"]},
+              "stroke_bound_mm": 34.1, "flags": [], "gain_sets": []}
     tables.write_tables(report, str(tmp_path))
     assert calls == [(str(tmp_path), sorted(tables.TABLE_FILES))]
 
@@ -465,20 +465,16 @@ def test_stale_compile_temporaries_are_cleaned(fresh_cache):
 
 # ============================================================ 3. tuning with CVODES
 
-def test_optimize_with_cvodes_runs(tmp_path, capfd):
-    """`--integrator cvodes` failed wherever gcc exists (CasADi cannot JIT a CVODES node)."""
+def test_optimize_has_no_cvodes_tuning_integrator(tmp_path, capsys):
+    """`--integrator cvodes` failed wherever gcc exists (CasADi cannot JIT a CVODES node). The tuner's
+    global phase runs batches through the compiled RK4 kernels, so the option is gone: every winner is
+    checked with CVODES at rtol 1e-10 instead. Asking for it is bad input: exit 2, one line."""
     from tuning import optimize
 
-    code = optimize.main(["--integrator", "cvodes", "--controller", "pd", "--horizon", "0.1", "--starts", "1",
-                          "--max-iter", "2", "--out", str(tmp_path), "--quiet"])
-    out, err = capfd.readouterr()
-    assert code == 0, err
-    assert "error" not in err.lower() and "WARNING" not in err
-    report = no_nan((tmp_path / "tuned_gains.json").read_text())
-    assert report["settings"]["integrator"] == "cvodes"
-    paper = next(s for s in report["gain_sets"] if s["label"] == "paper")
-    ref = simulate(resolve_scenario("paper", 0.1), "pd", None, integrator="cvodes")
-    assert paper["mae_mm"] == pytest.approx(ref.metrics.mae_mm, rel=1e-9)
+    code = optimize.main(["--integrator", "cvodes", "--controller", "pd", "--out", str(tmp_path), "--quiet"])
+    assert code == 2
+    one_error_line(capsys.readouterr().err, "optimize: error:", "--integrator")
+    assert list(tmp_path.iterdir()) == []
 
 
 # ============================================================ 5, 6. verify: where it writes, one set, interrupts
@@ -606,7 +602,7 @@ def test_optimize_where_the_paper_gains_blow_up_reports_and_exits_0(tmp_path, ca
     r = cli.main(["--scenario", str(sc), "--controller", "pd", "--horizon", "0.1", "--integrator", "rk", "--quiet"])
     assert r == 0
     code = optimize.main(["--scenario", str(sc), "--controller", "pd", "--horizon", "0.1", "--starts", "2",
-                          "--max-iter", "3", "--out", str(out), "--quiet"])
+                          "--evals", "40", "--max-iter", "3", "--sets", "tuned", "--out", str(out), "--quiet"])
     assert code == 0, capsys.readouterr().err
     report = no_nan((out / "tuned_gains.json").read_text())
     paper = next(s for s in report["gain_sets"] if s["label"] == "paper")
@@ -621,7 +617,6 @@ def test_optimize_where_the_paper_gains_blow_up_reports_and_exits_0(tmp_path, ca
     (["--max-iter", "0"], ["--max-iter"]),
     (["--max-iter", "10001"], ["--max-iter", "10000"]),
     (["--starts", "100000"], ["--starts"]),
-    (["--rtol", "1e-30"], ["--rtol", "1e-15"]),
     (["--horizon", "1e9"], ["samples", "at most"]),
     (["--horizon", "100", "--substeps", "1000"], ["RK4 steps"]),
 ])

@@ -63,14 +63,13 @@ TUNING_SUBSTEPS = 8
 """RK4 steps per sample while tuning. Tuned loops ride the pressure bounds, where the valve term's
 sqrt has an unbounded derivative: with 4 substeps a longer search exploits the RK4 error (the
 winner then fails the 1e-4 CVODES check); 8 passes it on the paper scenario."""
-MAX_EVALS = 10**6
-
 
 _margin_fraction = float_in(0.0, 0.49, "fraction", low_open=False)
 """--pressure-margin: a fraction of Ps - Pr in [0, 0.49]."""
 _nonneg_float = float_in(0.0, 1e3, "number of mm", low_open=False)
 """--stroke-margin [mm]: 0 .. 1000 (a margin past the stroke is refused by ``DesignMargins``)."""
 MAX_EVALS = 10**6
+"""Upper limit of --evals (simulations per global run)."""
 
 
 def build_parser() -> OneLineArgumentParser:
@@ -153,7 +152,6 @@ def prepare(args) -> dict:
         scenario = apply_overrides(scenario, parse_overrides(args.overrides))
     if args.horizon is not None:
         scenario = scenario.with_horizon(args.horizon)
-    check_run_size(scenario, args.integrator, args.substeps, MAX_TUNING_SAMPLES, "a tuning run")
     controllers = CONTROLLERS if args.controller == "both" else (args.controller,)
     extra = [n.strip() for n in args.free.split(",") if n.strip()]
     allowed = sorted({n for c in controllers for n in GAIN_NAMES[c]})
@@ -191,12 +189,22 @@ def gain_set(scenario: Scenario, cfg, label: str, gains: list[float], margins: D
     ctrl = cfg.controller
     g = gains_from_vector(ctrl, gains)
     r = simulate(scenario, ctrl, g, cfg.mode, "rk", substeps=cfg.substeps)
-    rho = loop_spectral_radius(scenario, ctrl, gains, cfg.substeps)
+    rho = spectral_radius_or_none(scenario, ctrl, gains, cfg.substeps)
     entry = {"controller": ctrl, "label": label, "gains": gains_dict(g), "mae_mm": r.metrics.mae_mm,
              "steady_mae_mm": r.metrics.steady_mae_mm, "lag_ms": r.metrics.lag_ms, "status": r.status,
              "stop_time_s": r.domain.stop_time_s, "spectral_radius": rho, "design_margins": margins.as_dict()}
     entry["margins"] = stability_margins(scenario, ctrl, gains)
     return entry
+
+
+def spectral_radius_or_none(scenario: Scenario, ctrl: str, gains, substeps: int) -> float | None:
+    """The sampled loop's spectral radius, or None where the linearisation is not finite (e.g. a plant
+    whose paper gains blow up at once, beta = 1e300)."""
+    try:
+        rho = loop_spectral_radius(scenario, ctrl, gains, substeps)
+    except np.linalg.LinAlgError:
+        return None
+    return rho if np.isfinite(rho) else None
 
 
 def stability_margins(scenario: Scenario, controller: str, gains) -> dict | None:
@@ -207,7 +215,7 @@ def stability_margins(scenario: Scenario, controller: str, gains) -> dict | None
         return None
     try:
         return loop_margins(scenario, controller, gains)
-    except (ImportError, InputError):
+    except (ImportError, InputError, ValueError, np.linalg.LinAlgError):
         return None
 
 
