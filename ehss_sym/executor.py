@@ -6,16 +6,25 @@ distributed cluster when a scheduler address is given (``--scheduler tcp://HOST:
 ``$EHSS_DASK_SCHEDULER``; Dask is the optional extra ``[dask]``).
 
 Callers chunk their work deterministically (a fixed chunk size, never one chunk per worker) and
-seed per task, so results never depend on who ran them or how many workers there were.
+seed per task, so results never depend on who ran them or how many workers there were. ``fn`` must
+be a module-level function and ``items`` picklable (they travel to other processes or machines).
+
+On Dask, a worker builds the compiled kernels it needs into its own cache (``$EHSS_CACHE_DIR`` or
+``~/.cache/ehss_sym`` on that machine, keyed by source hash as locally) or falls back to CasADi's
+virtual machine when it has no compiler; when a worker dies, Dask reruns its tasks elsewhere.
 """
 from __future__ import annotations
 
+import operator
 import os
+import uuid
 
 from .errors import InputError
 
 SCHEDULER_ENV = "EHSS_DASK_SCHEDULER"
 """Environment variable naming a Dask scheduler address (``tcp://HOST:PORT``)."""
+CONNECT_TIMEOUT_S = 20.0
+"""How long to wait for a Dask scheduler before giving up [s]."""
 
 
 def default_workers() -> int:
@@ -60,12 +69,74 @@ class LocalExecutor:
         return list(self._pool().map(fn, items))
 
 
-def get_executor(workers: int | None = None, scheduler: str | None = None):
-    """The executor for ``workers`` local processes (default: all cores), or a Dask cluster."""
+class DaskExecutor:
+    """Tasks on a Dask distributed cluster: one Dask task per item, gathered in order.
+
+    ``client``: a ``distributed.Client`` (e.g. on a ``LocalCluster``) or a scheduler address.
+    Tasks are impure (never deduplicated or cached across calls); a task lost with its worker is
+    rerun by Dask on another one, and the results are the same numbers.
+    """
+
+    def __init__(self, client):
+        try:
+            from distributed import Client
+        except ImportError:
+            raise InputError("the Dask executor needs the optional extra: pip install -e '.[dask]'") from None
+        if isinstance(client, Client):
+            self.client = client
+        else:
+            try:
+                self.client = Client(str(client), timeout=CONNECT_TIMEOUT_S, set_as_default=False)
+            except (OSError, TimeoutError) as exc:
+                raise InputError(f"cannot reach the Dask scheduler {client!r}: {str(exc).splitlines()[0]} "
+                                 f"(allowed: a running scheduler's tcp://HOST:PORT)") from None
+
+    @property
+    def workers(self) -> int:
+        """Worker threads on the cluster now (tasks that can run at once)."""
+        info = self.client.scheduler_info()
+        return max(1, sum(w.get("nthreads", 1) for w in info.get("workers", {}).values()))
+
+    def map(self, fn, items) -> list:
+        items = list(items)
+        if not items:
+            return []
+        tag = uuid.uuid4().hex[:12]
+        futures = self.client.map(fn, items, key=[f"ehss-{tag}-{k}" for k in range(len(items))], pure=False)
+        return self.client.gather(futures)
+
+
+_DASK: dict[str, DaskExecutor] = {}
+
+
+def get_executor(workers: int | None = None, scheduler=None):
+    """The executor for ``workers`` local processes (default: all cores), or a Dask cluster.
+
+    ``scheduler``: a Dask scheduler address ``tcp://HOST:PORT`` (default ``$EHSS_DASK_SCHEDULER``)
+    or a ``distributed.Client``; then ``workers`` is ignored (the cluster has its own).
+    """
     scheduler = scheduler or os.environ.get(SCHEDULER_ENV) or None
-    if scheduler:
-        raise InputError(f"Dask scheduler {scheduler!r}: the Dask executor is not available yet")
-    w = default_workers() if workers is None else int(workers)
+    if scheduler is not None:
+        if not isinstance(scheduler, str):
+            return DaskExecutor(scheduler)
+        if "://" not in scheduler:
+            raise InputError(f"Dask scheduler address {scheduler!r} is not a URL (allowed: tcp://HOST:PORT)")
+        if scheduler not in _DASK:
+            _DASK[scheduler] = DaskExecutor(scheduler)
+        return _DASK[scheduler]
+    try:
+        if isinstance(workers, bool):
+            raise TypeError
+        w = default_workers() if workers is None else operator.index(workers)
+    except TypeError:
+        raise InputError(f"workers must be an integer >= 1, got {workers!r}") from None
     if w < 1:
         raise InputError(f"workers must be >= 1, got {workers!r}")
     return SerialExecutor() if w == 1 else LocalExecutor(w)
+
+
+def add_scheduler_argument(parser) -> None:
+    """``--scheduler tcp://HOST:PORT`` on a command that sweeps (default ``$EHSS_DASK_SCHEDULER``)."""
+    parser.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                        help=f"run the sweep on this Dask scheduler (default ${SCHEDULER_ENV}, else local "
+                             "worker processes; needs pip install -e '.[dask]')")
