@@ -90,7 +90,7 @@ def _eval_chunk(task) -> np.ndarray:
     its disk cache, compiling it there first if needed (or falls back to the VM)."""
     spec, G, P, compiled = task
     f = batch_function(spec, G.shape[1], compiled)
-    out = f(G, P) if spec.param_input else f(G)
+    out = f.call({"g": G, "p": P} if spec.param_input else {"g": G})["stats"]
     return np.array(out).reshape(len(METRIC_NAMES), G.shape[1])
 
 
@@ -136,7 +136,7 @@ def _structure_mismatch(a: Scenario, b: Scenario) -> str | None:
 def batch_metrics(scenario="paper", controller: str = "pd", gains=None, mode: str = "sampled",
                   substeps: int = DEFAULT_SUBSTEPS, horizon: float | None = None, threads: int | None = None,
                   compiled: bool = True, cfg: LoopConfig | None = None, plants=None,
-                  executor=None) -> BatchResult:
+                  executor=None, substep_tol: float | None = None) -> BatchResult:
     """Evaluate many gain sets of ``controller`` (rows of ``gains``, or gains dataclasses) at once.
 
     ``threads``: default all cores. ``cfg`` overrides mode/substeps (it must be an ``rk`` loop of
@@ -145,6 +145,8 @@ def batch_metrics(scenario="paper", controller: str = "pd", gains=None, mode: st
     plant kind, initial state; other plant parameters and disturbance free), one per gain row, or
     one gain row for all of them; evaluated by the ``param_input`` kernel (one compile for all).
     ``executor``: what maps the chunks (default ``ehss_sym.executor.get_executor(threads)``).
+    ``substep_tol``: choose the substeps of each sample from ``substeps`` up by step doubling to
+    this tolerance (``ehss_sym.adaptive``; sampled mode) instead of ``substeps`` in every sample.
     """
     check_controller(controller)
     sc = resolve_scenario(scenario, horizon)
@@ -171,7 +173,7 @@ def batch_metrics(scenario="paper", controller: str = "pd", gains=None, mode: st
             raise InputError(f"{len(G)} gain rows for {len(members)} plants (allowed: one row, or one per plant)")
     if cfg is None:
         cfg = loop_config(sc, controller, mode, "rk", substeps)
-    spec = KernelSpec(sc, cfg, "metrics", param_input=members is not None)
+    spec = KernelSpec(sc, cfg, "metrics", param_input=members is not None, substep_tol=substep_tol)
     P = None if members is None else np.array([parameter_vector(m) for m in members], float).T
     if executor is None:
         threads = default_threads() if threads is None else max(1, int(threads))

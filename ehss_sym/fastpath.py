@@ -193,6 +193,10 @@ class KernelSpec:
     ks_rho: float = KS_RHO
     """Sharpness rho of the Kreisselmeier-Steinhauser aggregates of the ``objective`` kind [-]:
     KS(q) = (1/rho) log sum_k exp(rho q_k) lies in [max q, max q + log(N)/rho]."""
+    substep_tol: float | None = None
+    """None: ``cfg.substeps`` RK4 steps in every sample. A number (sampled mode): the substeps of
+    each sample are chosen by step doubling from ``cfg.substeps`` up until two resolutions agree
+    to this tolerance (``ehss_sym.adaptive``); the kernel then also outputs ``substeps``."""
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -208,6 +212,12 @@ class KernelSpec:
         rho = self.ks_rho
         if isinstance(rho, bool) or not isinstance(rho, (int, float)) or not math.isfinite(rho) or rho <= 0:
             raise InputError(f"ks_rho must be a finite number > 0, got {rho!r}")
+        tol = self.substep_tol
+        if tol is not None:
+            if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not math.isfinite(tol) or tol <= 0:
+                raise InputError(f"substep_tol must be a finite number > 0 or None, got {tol!r}")
+            if self.cfg.mode != "sampled":
+                raise InputError("substep_tol (substeps chosen per sample) needs the sampled mode")
 
     @property
     def resolved_method(self) -> str:
@@ -221,7 +231,9 @@ class KernelSpec:
         s = "".join(str(k) for k in self.sens)
         m = {"forward": "f", "plant_jacobian": "j"}[self.resolved_method]
         return (f"ehss_{self.kind}_{c.controller}_{c.mode[0]}{c.substeps}_{c.n_samples}" + (f"_d{s}{m}" if s else "")
-                + ("_p" if self.param_input else ""))
+                + ("_p" if self.param_input else "")
+                + ("" if self.substep_tol is None else "_a" + format(self.substep_tol, ".3g").replace("-", "m")
+                   .replace(".", "p").replace("+", "")))
 
     def structure(self) -> "KernelSpec":
         """The key of a ``param_input`` kernel: the scenario with every entry of p at a fixed value
@@ -345,6 +357,94 @@ def _initial_plant_state(spec: KernelSpec, p) -> list:
     return [float(sc.y0), float(sc.v0), P1, P2]
 
 
+def kernel_parameters(spec: KernelSpec):
+    """(p_in, p): the input symbol (None without ``param_input``) and the p the kernel computes with
+    (the scenario's numbers as a DM, or p_in with the reference entries replaced by the scenario's)."""
+    sc = spec.scenario
+    if not spec.param_input:
+        return None, ca.DM(parameter_vector(sc))
+    p_in = ca.SX.sym("p", len(P_NAMES))
+    ref = [P_NAMES.index("yd_amp"), P_NAMES.index("yd_freq")]
+    p = ca.vertcat(*[ca.SX(sc.yd_amplitude) if k == ref[0] else ca.SX(sc.yd_frequency) if k == ref[1]
+                     else p_in[k] for k in range(len(P_NAMES))])
+    return p_in, p
+
+
+def initial_kernel_state(spec: KernelSpec, p) -> list:
+    """The loop state X0 (``simulation.initial_loop_state``), with R7 applied to p when it is an input."""
+    sc, cfg = spec.scenario, spec.cfg
+    yd0 = sc.yd_amplitude * math.sin(0.0)
+    return _initial_plant_state(spec, p) + initial_controller_state(cfg.controller, cfg.mode, float(sc.y0), yd0)
+
+
+def metrics_acc_step(spec: KernelSpec, nx: int) -> ca.Function:
+    """``metrics_acc(acc, Xn, i, yd_next, p) -> acc_next`` of the ``metrics`` kernel (``METRIC_NAMES``).
+
+    acc = (sum sqrt(e^2 + eps^2), sum |e| over valid samples, their number, alive, stop reason,
+    extremes of y, P1, P2 over valid samples, max |i| while alive); Xn the loop state at t_{k+1}."""
+    acc, Xn, i = ca.SX.sym("acc", METRICS_ACC), ca.SX.sym("Xn", nx), ca.SX.sym("i")
+    ydn, p = ca.SX.sym("yd_next"), ca.SX.sym("p", len(P_NAMES))
+    Jsum, abs_sum, n_valid, alive, reason, ext, iabs = acc[0], acc[1], acc[2], acc[3], acc[4], acc[5:11], acc[11]
+    e = ydn - Xn[0]
+    finite = ca.SX(1)
+    for k in range(nx):
+        finite = ca.logic_and(finite, ca.fabs(Xn[k]) < np.inf)
+    s = _limits(spec, p)[0]
+    stroke = s if getattr(spec.scenario, "has_chambers", True) else np.inf  # the reduced plant has none
+    good = ca.logic_and(alive > 0, ca.logic_and(finite, ca.fabs(Xn[0]) < stroke))
+    stopping = ca.logic_and(alive > 0, ca.logic_not(good))
+    new_ext = _extreme_update(ext, [Xn[0], Xn[2], Xn[3]])
+    # i_k acts over [t_k, t_k+1): it counts while the run is alive at t_k (simulate's current[:stop])
+    out = ca.vertcat(Jsum + ca.sqrt(e**2 + EPS_M**2), abs_sum + ca.if_else(good, ca.fabs(e), 0),
+                     n_valid + ca.if_else(good, 1, 0), ca.if_else(good, 1, 0),
+                     ca.if_else(stopping, ca.if_else(finite, 1, 2), reason),
+                     ca.if_else(good, new_ext, ext),
+                     ca.if_else(ca.logic_and(alive > 0, ca.fabs(i) > iabs), ca.fabs(i), iabs))
+    f = ca.Function("metrics_acc", [acc, Xn, i, ydn, p], [out], ["acc", "Xn", "i", "yd_next", "p"], ["acc_next"])
+    assert not f.has_free()
+    return f
+
+
+def metrics_acc0(X0: list) -> list:
+    """Initial accumulators of the ``metrics`` kernel (extremes start at the t_0 values)."""
+    return [0.0, 0.0, 0.0, 1.0, 0.0] + [X0[0], X0[0], X0[2], X0[2], X0[3], X0[3]] + [0.0]
+
+
+def metrics_outputs(acc, n_samples: int):
+    """The ``stats`` column (``METRIC_NAMES``) from the final metrics accumulators."""
+    return ca.vertcat(1e3 * acc[0] / n_samples, acc[1], acc[2], acc[4], acc[5:12])
+
+
+def objective_acc0() -> list:
+    """Initial accumulators of the ``objective`` kernel: sum 0, extremes +-inf, KS m = -inf, S = 0."""
+    return [0.0] + [-math.inf, math.inf] * 3 + [-math.inf] * len(KS_NAMES) + [0.0] * len(KS_NAMES)
+
+
+OBJECTIVE_ACC = 7 + 2 * len(KS_NAMES)
+"""Accumulators of the ``objective`` kernel: surrogate sum, 6 extremes, 8 KS maxima m, 8 KS sums S."""
+METRICS_ACC = 12
+"""Accumulators of the ``metrics`` kernel (``metrics_acc_step``)."""
+
+
+def objective_outputs(spec: KernelSpec, acc, Sacc, p) -> tuple[list, list]:
+    """(outputs, names) of the ``objective`` kernel from the final accumulators (and their
+    sensitivities Sacc, OBJECTIVE_ACC x n_sens, or None): J, c, ks, qmax[, dJ, dc, dks]."""
+    s, Ps, Pr = _limits(spec, p)
+    span = Ps - Pr
+    nks = len(KS_NAMES)
+    J = 1e3 * acc[0] / spec.cfg.n_samples
+    hi_lo = acc[1:7]
+    c = ca.vertcat((hi_lo[0] - s) / s, (-hi_lo[1] - s) / s, (hi_lo[2] - Ps) / span,
+                   (Pr - hi_lo[3]) / span, (hi_lo[4] - Ps) / span, (Pr - hi_lo[5]) / span)
+    m, Ssum = acc[7:7 + nks], acc[7 + nks:]
+    ks = m + ca.log(Ssum) / spec.ks_rho
+    outs, names = [J, c, ks, m], ["J", "c", "ks", "qmax"]
+    if Sacc is not None:
+        outs += [ca.jtimes(J, acc, Sacc), ca.jtimes(c, acc, Sacc), ca.jtimes(ks, acc, Sacc)]
+        names += ["dJ", "dc", "dks"]
+    return outs, names
+
+
 @lru_cache(maxsize=None)
 def kernel_functions(spec: KernelSpec) -> tuple[ca.Function, ca.Function, object]:
     """(``fold_step``, ``fold_finish``, Z0) of ``spec`` as SX Functions (see module docstring).
@@ -356,27 +456,16 @@ def kernel_functions(spec: KernelSpec) -> tuple[ca.Function, ca.Function, object
     sc, cfg = spec.scenario, spec.cfg
     sample = loop_sample(cfg).expand()
     nx, ng = sample.size1_in(0), sample.size1_in(2)
-    if spec.param_input:
-        p_in = ca.SX.sym("p", len(P_NAMES))
-        ref = [P_NAMES.index("yd_amp"), P_NAMES.index("yd_freq")]
-        p = ca.vertcat(*[ca.SX(sc.yd_amplitude) if k == ref[0] else ca.SX(sc.yd_frequency) if k == ref[1]
-                         else p_in[k] for k in range(len(P_NAMES))])
-    else:
-        p_in, p = None, ca.DM(parameter_vector(sc))
-    x0 = _initial_plant_state(spec, p)
-    yd0 = sc.yd_amplitude * math.sin(0.0)
-    X0 = x0 + initial_controller_state(cfg.controller, cfg.mode, float(sc.y0), yd0)
-    s, Ps, Pr = _limits(spec, p)
+    p_in, p = kernel_parameters(spec)
+    X0 = initial_kernel_state(spec, p)
     g, tk, ydn = ca.SX.sym("g", ng), ca.SX.sym("tk"), ca.SX.sym("yd_next")
-    nks = len(KS_NAMES)
     if spec.kind == "objective":
-        n_acc = 7 + 2 * nks
-        acc_step = _objective_acc_step(spec, n_acc)
-        Z = ca.SX.sym("Z", nx + n_acc)
+        acc_step = _objective_acc_step(spec, OBJECTIVE_ACC)
+        Z = ca.SX.sym("Z", nx + OBJECTIVE_ACC)
         X = Z[:nx]
         Xn, i = sample(X, tk, g, p)
         Zn = ca.vertcat(Xn, acc_step(Z[nx:], Xn[:4], i, ydn, p))
-        Z0 = X0 + [0.0] + [-math.inf, math.inf] * 3 + [-math.inf] * nks + [0.0] * nks
+        Z0 = X0 + objective_acc0()
         ns = len(spec.sens)
         if ns:
             S = ca.SX.sym("S", Z.numel(), ns)
@@ -391,43 +480,18 @@ def kernel_functions(spec: KernelSpec) -> tuple[ca.Function, ca.Function, object
             Z0 = Z0 + [0.0] * (Z.numel() * ns)
         else:
             Zin, Zout = Z, Zn
-        span = Ps - Pr
         Zf = ca.SX.sym("Z", Zin.numel())
         Zb = Zf[:Z.numel()]
-        J = 1e3 * Zb[nx] / cfg.n_samples
-        hi_lo = Zb[nx + 1:nx + 7]
-        c = ca.vertcat((hi_lo[0] - s) / s, (-hi_lo[1] - s) / s, (hi_lo[2] - Ps) / span,
-                       (Pr - hi_lo[3]) / span, (hi_lo[4] - Ps) / span, (Pr - hi_lo[5]) / span)
-        m, Ssum = Zb[nx + 7:nx + 7 + nks], Zb[nx + 7 + nks:]
-        ks = m + ca.log(Ssum) / spec.ks_rho
-        outs, names = [J, c, ks, m], ["J", "c", "ks", "qmax"]
-        if ns:
-            Sf = ca.reshape(Zf[Z.numel():], Z.numel(), ns)
-            outs += [ca.jtimes(J, Zb, Sf), ca.jtimes(c, Zb, Sf), ca.jtimes(ks, Zb, Sf)]
-            names += ["dJ", "dc", "dks"]
+        Sacc = ca.reshape(Zf[Z.numel():], Z.numel(), ns)[nx:, :] if ns else None
+        outs, names = objective_outputs(spec, Zb[nx:], Sacc, p)
     else:
-        Z = ca.SX.sym("Z", nx + 12)
-        X, Jsum, abs_sum, n_valid, alive, reason, ext, iabs = (Z[:nx], Z[nx], Z[nx + 1], Z[nx + 2], Z[nx + 3],
-                                                              Z[nx + 4], Z[nx + 5:nx + 11], Z[nx + 11])
-        Xn, i = sample(X, tk, g, p)
-        e = ydn - Xn[0]
-        finite = ca.SX(1)
-        for k in range(nx):
-            finite = ca.logic_and(finite, ca.fabs(Xn[k]) < np.inf)
-        stroke = s if getattr(sc, "has_chambers", True) else np.inf  # the reduced plant has none
-        good = ca.logic_and(alive > 0, ca.logic_and(finite, ca.fabs(Xn[0]) < stroke))
-        stopping = ca.logic_and(alive > 0, ca.logic_not(good))
-        new_ext = _extreme_update(ext, [Xn[0], Xn[2], Xn[3]])
-        # i_k acts over [t_k, t_k+1): it counts while the run is alive at t_k (simulate's current[:stop])
-        Zn = ca.vertcat(Xn, Jsum + ca.sqrt(e**2 + EPS_M**2), abs_sum + ca.if_else(good, ca.fabs(e), 0),
-                        n_valid + ca.if_else(good, 1, 0), ca.if_else(good, 1, 0),
-                        ca.if_else(stopping, ca.if_else(finite, 1, 2), reason),
-                        ca.if_else(good, new_ext, ext),
-                        ca.if_else(ca.logic_and(alive > 0, ca.fabs(i) > iabs), ca.fabs(i), iabs))
-        Z0 = X0 + [0.0, 0.0, 0.0, 1.0, 0.0] + [X0[0], X0[0], X0[2], X0[2], X0[3], X0[3]] + [0.0]
+        Z = ca.SX.sym("Z", nx + METRICS_ACC)
+        Xn, i = sample(Z[:nx], tk, g, p)
+        Zn = ca.vertcat(Xn, metrics_acc_step(spec, nx)(Z[nx:], Xn, i, ydn, p))
+        Z0 = X0 + metrics_acc0(X0)
         Zin, Zout = Z, Zn
         Zf = ca.SX.sym("Z", Z.numel())
-        outs = [ca.vertcat(1e3 * Zf[nx] / cfg.n_samples, Zf[nx + 1], Zf[nx + 2], Zf[nx + 4], Zf[nx + 5:nx + 12])]
+        outs = [metrics_outputs(Zf[nx:], cfg.n_samples)]
         names = ["stats"]
     pin = [p_in] if spec.param_input else []
     pname = ["p"] if spec.param_input else []
@@ -451,8 +515,13 @@ def reference_samples(spec: KernelSpec) -> np.ndarray:
 
 
 def vm_kernel(spec: KernelSpec) -> ca.Function:
-    """The kernel in CasADi's virtual machine: ``fold_step.mapaccum`` over N, then ``fold_finish``."""
+    """The kernel in CasADi's virtual machine: ``fold_step.mapaccum`` over N, then ``fold_finish``
+    (an adaptive kernel: ``ehss_sym.adaptive.vm_kernel``)."""
     spec = spec.structure()
+    if spec.substep_tol is not None:
+        from . import adaptive
+
+        return adaptive.vm_kernel(spec)
     step, finish, Z0 = kernel_functions(spec)
     cfg = spec.cfg
     g = ca.MX.sym("g", step.size1_in(3))
@@ -583,7 +652,12 @@ def _kernel(spec: KernelSpec, compiled: bool) -> ca.Function:
             _say_once("no-compiler", "no C compiler found ($CC, gcc, cc): using CasADi's virtual machine "
                                      "(correct, about 10x slower)")
         else:
-            source = kernel_source(spec)
+            if spec.substep_tol is None:
+                source = kernel_source(spec)
+            else:
+                from . import adaptive
+
+                source = adaptive.kernel_source(spec)
             try:
                 path = build_shared(spec.label, source, compiler)
                 return ca.external(spec.label, str(path))

@@ -130,3 +130,19 @@ def test_bad_plants_are_input_errors():
                       plants=[with_overrides(preset("paper"), {"yd_amplitude": 0.5})])
     with pytest.raises(InputError, match="gain rows"):
         batch_metrics("paper", "pd", [[45.0, 14.0]] * 2, horizon=0.1, plants=PLANTS[:3])
+
+
+def test_adaptive_batch_over_plants_equals_the_adaptive_kernel_run_by_run():
+    """substep_tol: each run of the batch (param_input, adaptive) equals the folded adaptive metrics
+    kernel of its own plant (same bytes: the same C arithmetic with p folded or read)."""
+    from ehss_sym.fastpath import METRIC_NAMES, KernelSpec, kernel
+    from ehss_sym.simulation import loop_config
+
+    res = batch_metrics("paper", "pd", [[45.0, 14.0]], horizon=0.3, plants=PLANTS, substeps=1, substep_tol=1e-7)
+    for k, m in enumerate(PLANTS):
+        sc = m.with_horizon(0.3)
+        st = np.array(kernel(KernelSpec(sc, loop_config(sc, "pd", "sampled", "rk", 1), "metrics",
+                                        substep_tol=1e-7))(g=[45.0, 14.0])["stats"]).ravel()
+        n = int(st[METRIC_NAMES.index("n_valid")])
+        assert res.n_valid[k] == n
+        assert res.mae_mm[k] == pytest.approx(1e3 * st[1] / n, rel=1e-13)

@@ -21,7 +21,7 @@ from ehss_sym.plant import parameter_vector
 from ehss_sym.scenario import preset, with_overrides
 from ehss_sym.simulation import initial_loop_state, loop_config, resolve_scenario
 from tuning.bandwidth import adrc_from_bandwidths
-from ehss_sym.gains import gains_vector
+from ehss_sym.gains import gains_vector, make_gains
 
 HAVE_CC = fastpath.find_compiler() is not None
 
@@ -284,3 +284,88 @@ def test_compiled_param_input_adrc_objective_matches_the_vm():
         assert a.shape == b.shape and rel(a, b, 1e-12) <= 1e-10, name
     out = comp(g=ADRC_G, p=p)
     assert out["ks"].shape == (8, 1) and out["dks"].shape == (8, 7) and out["qmax"].shape == (8, 1)
+
+
+# ------------------------------------------------------------- substeps chosen per sample (adaptive)
+TUNED_PD = [47.55887950567462, 14.725616478520319]  # rides Ps: needs 8 uniform RK4 steps for 1e-6
+
+
+def adaptive_spec(controller, horizon, kind="metrics", sens=(), tol=1e-7, n0=1, scenario="paper", param_input=False):
+    sc = resolve_scenario(scenario, horizon)
+    return KernelSpec(sc, loop_config(sc, controller, "sampled", "rk", n0), kind, tuple(sens), "auto", param_input,
+                      substep_tol=tol)
+
+
+def test_adaptive_kernel_reaches_cvodes_where_uniform_rk4_does_not():
+    """Table II ADRC up to its stop (V2 -> 0 at 0.163 s, horizon 0.2 s): uniform RK4 x8 stops one sample
+    early (MAE off by 3e-4); the adaptive kernel (n0 = 1, tol 1e-7) stops at CVODES's sample and its MAE
+    agrees with CVODES at rtol 1e-10 to 1e-6 (measured 9e-9), refining to >= 64 substeps near the stop."""
+    ref = simulate("paper", "adrc", None, integrator="cvodes", rtol=1e-10, atol=1e-10, horizon=0.2)
+    assert ref.status == "invalid"
+    out = kernel(adaptive_spec("adrc", 0.2))(g=gains_vector(make_gains("adrc")))
+    st = np.array(out["stats"]).ravel()
+    names = fastpath.METRIC_NAMES
+    assert int(st[names.index("n_valid")]) == len(ref.t) - 1 and st[names.index("stop_reason")] == 1
+    assert abs(1e3 * st[1] / st[2] / ref.metrics.mae_mm - 1) <= 1e-6
+    uni = simulate("paper", "adrc", None, integrator="rk", substeps=8, horizon=0.2)
+    assert len(uni.t) != len(ref.t) or abs(uni.metrics.mae_mm / ref.metrics.mae_mm - 1) > 1e-5
+    assert float(out["substeps"]) > 2 * 200 + 64  # more than the minimum 2 per sample: it refined
+
+
+@pytest.mark.parametrize("controller, horizon, g, sens", [("pd", 0.3, TUNED_PD, (0, 1)),
+                                                          ("adrc", 0.05, ADRC_G, tuple(range(1, 8)))])
+def test_adaptive_compiled_equals_vm_and_objective_agrees_with_metrics(controller, horizon, g, sens):
+    """The C driver and the Python-loop VM give the same numbers (1e-10, floor 1e-12) and the same
+    substep total; the objective kernel makes the metrics kernel's choices (same J, same substeps)."""
+    for kind, s in (("metrics", ()), ("objective", sens)):
+        sp = adaptive_spec(controller, horizon, kind, s)
+        comp, vm = kernel(sp), vm_kernel(sp)
+        if HAVE_CC:
+            assert comp.class_name() == "External"
+        a, b = comp(g=g), vm(g=g)
+        assert float(a["substeps"]) == float(b["substeps"])
+        for name in comp.name_out():
+            assert rel(np.array(a[name]), np.array(b[name]), 1e-12) <= 1e-10, name
+    m = kernel(adaptive_spec(controller, horizon))(g=g)
+    o = kernel(adaptive_spec(controller, horizon, "objective", sens))(g=g)
+    assert float(m["substeps"]) == float(o["substeps"])
+    assert float(m["stats"][0]) == pytest.approx(float(o["J"]), rel=1e-14)
+
+
+@pytest.mark.parametrize("controller, horizon, g, sens", [("pd", 0.3, TUNED_PD, (0, 1)),
+                                                          ("adrc", 0.1, ADRC_G, tuple(range(1, 8)))])
+def test_adaptive_gradients_are_the_exact_derivative_of_the_discretisation(controller, horizon, g, sens):
+    """dJ, dc, dks of the adaptive objective kernel (PD: forward directions; ADRC: stage Jacobians)
+    against central FD of the same kernel's J, c, ks in log-gain. The substep choice makes the
+    discretisation piecewise smooth (J jumps by ~5e-7 relative where a sample's count switches,
+    measured on this PD case at +-1e-5), so h = 1e-7 and each FD is checked to straddle no switch
+    (second difference of J below 1e-10 relative); FD rounding ~1e-16 |J| / h, so tol 1e-5 relative to
+    each quantity's largest entry (floor 1e-6)."""
+    f = kernel(adaptive_spec(controller, horizon, "objective", sens, param_input=True, scenario=member(horizon)))
+    p = parameter_vector(member(horizon).with_horizon(horizon))
+    out = f(g=g, p=p)
+    gs = np.array([g[k] for k in sens])
+    h = 1e-7
+    runs = []
+    for j, k in enumerate(sens):
+        gp, gm = list(g), list(g)
+        gp[k] *= np.exp(h)
+        gm[k] *= np.exp(-h)
+        op, om = f(g=gp, p=p), f(g=gm, p=p)
+        J0, Jp, Jm = float(out["J"]), float(op["J"]), float(om["J"])
+        assert abs(Jp + Jm - 2 * J0) <= 1e-10 * J0, f"a substep switch within +-h of gain {k}"
+        runs.append((op, om))
+    for name, dname in (("J", "dJ"), ("c", "dc"), ("ks", "dks")):
+        d = np.array(out[dname]).reshape(-1, len(sens)) * gs
+        fd = np.column_stack([(np.array(op[name]) - np.array(om[name])).ravel() / (2 * h) for op, om in runs])
+        scale = np.maximum(np.max(np.abs(fd), axis=1, keepdims=True), 1e-6)
+        assert np.max(np.abs(d - fd) / scale) <= 1e-5, name
+
+
+def test_adaptive_rejects_the_continuous_mode_and_bad_tolerances():
+    sc = resolve_scenario("paper", 0.01)
+    with pytest.raises(Exception, match="sampled"):
+        KernelSpec(sc, loop_config(sc, "pd", "continuous", "rk", 1), substep_tol=1e-7)
+    for bad in (0.0, -1.0, float("nan"), True):
+        with pytest.raises(Exception, match="substep_tol"):
+            KernelSpec(sc, loop_config(sc, "pd", "sampled", "rk", 1), substep_tol=bad)

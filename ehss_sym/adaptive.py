@@ -1,0 +1,416 @@
+"""Fast-path kernels with substeps chosen per sample (sampled mode): step doubling on the plant.
+
+Why: near Ps or Pr the valve term sqrt(Ps - P1) has an unbounded slope and, as a chamber empties,
+beta/V grows without bound, so a fixed RK4 step that is accurate on most samples is far too coarse
+on a few (Table II's ADRC needs 128 steps per sample near its stop for a 1e-6 MAE, a tuned PD 8).
+
+Per sample k (``KernelSpec.substep_tol`` = tol set):
+
+1. the controller reads y(t_k) and gives i_k (held over the sample), as in ``closedloop.loop_sample``;
+2. RK4 over [t_k, t_k + Ts] with n and with 2n substeps; while
+   err(x_n, x_2n) = max(|dy|/s, Ts |dv|/s, |dP1|/span, |dP2|/span) > tol (s = V0/A1,
+   span = Ps - Pr), n doubles, up to n0 * 2^MAX_DOUBLINGS (n0 = ``cfg.substeps``). n starts at
+   the previous sample's accepted n, one level lower when that sample's err was below
+   tol/``COARSEN`` (RK4's error falls 16-fold per halving of h), never below n0;
+3. the sample is advanced with the 2n-substep RK4 (the finer of the last pair), then the
+   accumulators of the ``objective`` or ``metrics`` kind are updated as in ``ehss_sym.fastpath``.
+   The metrics kernel stops refining once its run has stopped (its state is no longer used).
+
+The discretisation is RK4 with a per-sample substep count: piecewise smooth in the gains. The
+sensitivities are those of the accepted 2n-substep pass with the count held, i.e. the exact
+derivative of the discretisation wherever the count does not switch (a switch is a jump of the
+size of the local error, below tol). The coarse trial passes carry no sensitivities; the 2n pass
+with sensitivities supplies x_2n itself. Output ``substeps``: total substeps of the accepted passes.
+
+Compiled: a C driver (written here) around CasADi's code of five small SX Functions
+(``ad_ctrl``, ``ad_trial``, ``ad_sub``, ``ad_acc``, ``ad_finish``); the virtual-machine fallback
+runs the same Functions from a Python loop (a ``casadi.Callback``; slow, same numbers to rounding).
+"""
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+
+import casadi as ca
+import numpy as np
+
+from .controllers import controller_step
+from .gains import GAIN_NAMES
+from .plant import P_NAMES, plant_ode, reference
+
+MAX_DOUBLINGS = 8
+"""At most n0 * 2^(MAX_DOUBLINGS + 1) substeps in one sample."""
+COARSEN = 32.0
+"""Start the next sample one level coarser when err < tol / COARSEN (2x margin on RK4's 16)."""
+
+
+def _rk4_substep(ode: ca.Function, x, i, t, h, p):
+    k1 = ode(x, i, t, p)
+    k2 = ode(x + h / 2 * k1, i, t + h / 2, p)
+    k3 = ode(x + h / 2 * k2, i, t + h / 2, p)
+    k4 = ode(x + h * k3, i, t + h, p)
+    return x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+@lru_cache(maxsize=None)
+def _rhs_jacobian(kind: str) -> ca.Function:
+    """``rhs_jac(x, i, t, p) -> (xdot, d xdot / d(x, i))``: the 4x5 Jacobian has 15 structural nonzeros."""
+    ode = plant_ode(kind)
+    x, i, t, p = ca.SX.sym("x", 4), ca.SX.sym("i"), ca.SX.sym("t"), ca.SX.sym("p", len(P_NAMES))
+    f = ode(x, i, t, p)
+    out = ca.Function("rhs_jac", [x, i, t, p], [f, ca.jacobian(f, ca.vertcat(x, i))])
+    assert not out.has_free()
+    return out
+
+
+def _rk4_substep_sens(kind: str, x, i, t, h, p, Sx, Si):
+    """One RK4 substep and its forward sensitivities, stage by stage: with A_j = d f/d(x, i) at
+    stage j, D_j = A_j [S_j; Si], S_{j+1} = Sx + c_j h D_j, Sx+ = Sx + h/6 (D1 + 2 D2 + 2 D3 + D4).
+    This is forward-mode differentiation of ``_rk4_substep`` (the same derivative, ordered so that
+    the sparse 4x5 A_j is formed once per stage and not once per gain direction)."""
+    jac = _rhs_jacobian(kind)
+
+    def stage(xs, ts, Ss):
+        f, A = jac(xs, i, ts, p)
+        return f, ca.mtimes(A, ca.vertcat(Ss, Si))
+
+    k1, D1 = stage(x, t, Sx)
+    k2, D2 = stage(x + h / 2 * k1, t + h / 2, Sx + h / 2 * D1)
+    k3, D3 = stage(x + h / 2 * k2, t + h / 2, Sx + h / 2 * D2)
+    k4, D4 = stage(x + h * k3, t + h, Sx + h * D3)
+    return x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4), Sx + h / 6 * (D1 + 2 * D2 + 2 * D3 + D4)
+
+
+@lru_cache(maxsize=None)
+def adaptive_functions(spec) -> dict:
+    """The SX Functions and Z0 of an adaptive kernel (module docstring); ``spec`` is a structure key.
+
+    Z = (X (nx), i (1), acc) followed by vec(S), S = dZ/dg[sens] (nzb x n_sens).
+    """
+    from . import fastpath as fp
+
+    cfg, sc = spec.cfg, spec.scenario
+    p_in, p = fp.kernel_parameters(spec)
+    X0 = fp.initial_kernel_state(spec, p)
+    nx = len(cfg.state_names)
+    ng = len(GAIN_NAMES[cfg.controller])
+    objective = spec.kind == "objective"
+    na = fp.OBJECTIVE_ACC if objective else fp.METRICS_ACC
+    nzb = nx + 1 + na
+    ns = len(spec.sens)
+    nz = nzb * (1 + ns)
+    Z = ca.SX.sym("Z", nz)
+    Zb = Z[:nzb]
+    S = ca.reshape(Z[nzb:], nzb, ns) if ns else None
+    g, tk, ydn = ca.SX.sym("g", ng), ca.SX.sym("tk"), ca.SX.sym("yd_next")
+    t, h = ca.SX.sym("t"), ca.SX.sym("h")
+    ode = plant_ode(cfg.plant)
+    pin = [p_in] if spec.param_input else []
+    pname = ["p"] if spec.param_input else []
+    opts = {"cse": True}
+
+    def pack(zb, s):
+        return ca.vertcat(zb, ca.vec(s)) if ns else zb
+
+    # 1. controller: i_k and c_{k+1} (with their sensitivities)
+    X, acc = Zb[:nx], Zb[nx + 1:]
+    yd, _ = reference(tk, p)
+    c_next, i = controller_step(cfg.controller)(X[4:], X[0], yd, g, cfg.Ts)
+    zb1 = ca.vertcat(X[:4], c_next, i, acc)
+    if ns:
+        E = ca.SX.zeros(ng, ns)
+        for j, k in enumerate(spec.sens):
+            E[k, j] = 1
+        d = ca.jtimes(ca.vertcat(c_next, i), ca.vertcat(X[4:], X[0], g), ca.vertcat(S[4:nx, :], S[0, :], E))
+        S1 = ca.vertcat(S[:4, :], d, S[nx + 1:, :])
+    ctrl = ca.Function("ad_ctrl", [Z, tk, g] + pin, [pack(zb1, S1 if ns else None)], ["Z", "tk", "g"] + pname,
+                       ["Z1"], opts)
+    # 2. one RK4 substep of the plant with i held (no sensitivities: the trial passes)
+    xs, i_s = ca.SX.sym("x", 4), ca.SX.sym("i")
+    trial = ca.Function("ad_trial", [xs, i_s, t, h] + pin, [_rk4_substep(ode, xs, i_s, t, h, p)],
+                        ["x", "i", "t", "h"] + pname, ["x_next"], opts)
+    # 3. the same substep on Z with the sensitivities of x (the accepted pass)
+    if ns:
+        if spec.resolved_method == "plant_jacobian":  # > 3 gains (measured: PD 2 gains faster by jtimes)
+            xn, Sx = _rk4_substep_sens(cfg.plant, Zb[:4], Zb[nx], t, h, p, S[:4, :], S[nx, :])
+        else:
+            xn = _rk4_substep(ode, Zb[:4], Zb[nx], t, h, p)
+            Sx = ca.jtimes(xn, ca.vertcat(Zb[:4], Zb[nx]), ca.vertcat(S[:4, :], S[nx, :]))
+        sub = ca.Function("ad_sub", [Z, t, h] + pin,
+                          [pack(ca.vertcat(xn, Zb[4:]), ca.vertcat(Sx, S[4:, :]))], ["Z", "t", "h"] + pname,
+                          ["Z_next"], opts)
+    else:
+        sub = None
+    # 4. accumulators at t_{k+1}
+    if objective:
+        step = fp._objective_acc_step(spec, na)
+        acc_n = step(acc, Zb[:4], Zb[nx], ydn, p)
+        if ns:
+            Sacc = ca.jtimes(acc_n, ca.vertcat(acc, Zb[:4], Zb[nx]), ca.vertcat(S[nx + 1:, :], S[:4, :], S[nx, :]))
+            Sn = ca.vertcat(S[:nx + 1, :], Sacc)
+    else:
+        acc_n = fp.metrics_acc_step(spec, nx)(acc, Zb[:nx], Zb[nx], ydn, p)
+    accf = ca.Function("ad_acc", [Z, ydn] + pin, [pack(ca.vertcat(Zb[:nx + 1], acc_n), Sn if ns else None)],
+                       ["Z", "yd_next"] + pname, ["Z_next"], opts)
+    # 5. outputs
+    if objective:
+        outs, names = fp.objective_outputs(spec, acc, S[nx + 1:, :] if ns else None, p)
+    else:
+        outs, names = [fp.metrics_outputs(acc, cfg.n_samples)], ["stats"]
+    finish = ca.Function("ad_finish", [Z, g] + pin, outs, ["Z", "g"] + pname, names, opts)
+    Z0 = X0 + [0.0] + (fp.objective_acc0() if objective else fp.metrics_acc0(X0)) + [0.0] * (nzb * ns)
+    s, Ps, Pr = fp._limits(spec, p)
+    scales = ca.vertcat(s, Ps - Pr)
+    if spec.param_input:
+        init = ca.Function("ad_init", [p_in], [ca.vertcat(*[ca.SX(v) if isinstance(v, float) else v for v in Z0]),
+                                               scales], ["p"], ["Z0", "scales"], opts)
+    else:
+        init = ca.Function("ad_init", [], [ca.DM(np.asarray(Z0, float)), ca.DM(scales)], [], ["Z0", "scales"])
+    fns = {"ctrl": ctrl, "trial": trial, "sub": sub, "acc": accf, "finish": finish, "init": init}
+    for f in fns.values():
+        assert f is None or not f.has_free()
+    alive = nx + 1 + 3 if not objective else None  # the metrics kernel's 'alive' flag in Z
+    return {"fns": fns, "nz": nz, "nx": nx, "ns": ns, "names": names, "alive": alive}
+
+
+def _error(xa: np.ndarray, xb: np.ndarray, s: float, span: float, Ts: float) -> float:
+    """err(x_n, x_2n) of the module docstring (NaN if a state is not finite)."""
+    d = [abs(xb[0] - xa[0]) / s, Ts * abs(xb[1] - xa[1]) / s, abs(xb[2] - xa[2]) / span, abs(xb[3] - xa[3]) / span]
+    err = 0.0
+    for v in d:
+        if not v <= err:
+            err = v
+    return err
+
+
+class AdaptiveVM(ca.Callback):
+    """The adaptive kernel in CasADi's virtual machine: the C driver's loop, in Python."""
+
+    def __init__(self, spec, name: str):
+        ca.Callback.__init__(self)
+        from .fastpath import reference_samples
+
+        self.spec = spec
+        self.parts = adaptive_functions(spec)
+        self.yd = reference_samples(spec)
+        self.nin = 2 if spec.param_input else 1
+        self.construct(name, {})
+
+    def get_n_in(self):
+        return self.nin
+
+    def get_n_out(self):
+        return len(self.parts["names"]) + 1
+
+    def get_name_in(self, k):
+        return ["g", "p"][k]
+
+    def get_name_out(self, k):
+        names = self.parts["names"] + ["substeps"]
+        return names[k]
+
+    def get_sparsity_in(self, k):
+        return ca.Sparsity.dense(self.parts["fns"]["ctrl"].size1_in(2) if k == 0 else len(P_NAMES), 1)
+
+    def get_sparsity_out(self, k):
+        fin = self.parts["fns"]["finish"]
+        return fin.sparsity_out(k) if k < fin.n_out() else ca.Sparsity.dense(1, 1)
+
+    def eval(self, arg):
+        fns, nx = self.parts["fns"], self.parts["nx"]
+        cfg = self.spec.cfg
+        Ts, tol, n0 = cfg.Ts, self.spec.substep_tol, cfg.substeps
+        g = arg[0]
+        pp = [arg[1]] if self.spec.param_input else []
+        Z, scales = fns["init"].call(pp)
+        Z = np.array(Z, float).ravel()
+        s, span = (float(v) for v in np.array(scales).ravel())
+        total, lev0, alive = 0.0, 0, self.parts["alive"]
+        for k in range(cfg.n_samples):
+            tk = k * Ts
+            Z = np.array(fns["ctrl"](Z, tk, g, *pp), float).ravel()
+            x0, i = Z[:4], float(Z[nx])
+
+            def run(n):
+                h, x = Ts / n, x0
+                for j in range(n):
+                    x = np.array(fns["trial"](x, i, tk + j * h, h, *pp), float).ravel()
+                return x
+
+            def accepted(n, Zs):
+                h = Ts / n
+                for j in range(n):
+                    Zs = np.array(fns["sub"](Zs, tk + j * h, h, *pp), float).ravel()
+                return Zs
+
+            dead = alive is not None and not Z[alive] > 0
+            lev = 0 if dead else lev0
+            n = n0 << lev
+            xa = run(n)
+            while True:
+                if fns["sub"] is None:
+                    xb = run(2 * n)
+                else:
+                    Zc = accepted(2 * n, Z)
+                    xb = Zc[:4]
+                err = _error(xa, xb, s, span, Ts)
+                if dead or not err > tol or lev == MAX_DOUBLINGS:
+                    break
+                xa, n, lev = xb, 2 * n, lev + 1
+            lev0 = lev - 1 if lev > 0 and err * COARSEN < tol else lev
+            total += 2 * n
+            if fns["sub"] is None:
+                Z[:4] = xb
+            else:
+                Z = Zc
+            Z = np.array(fns["acc"](Z, self.yd[k], *pp), float).ravel()
+        return list(fns["finish"].call([ca.DM(Z), g] + pp)) + [ca.DM(total)]
+
+
+_VMS: list = []  # Callbacks must outlive every Function that calls them
+
+
+def vm_kernel(spec) -> ca.Function:
+    """The adaptive kernel in the VM (a Callback wrapped in a plain Function of the same inputs)."""
+    cb = AdaptiveVM(spec, spec.label + "_cb")
+    _VMS.append(cb)
+    ins = [ca.MX.sym(n, cb.sparsity_in(k)) for k, n in enumerate(cb.name_in())]
+    f = ca.Function(spec.label, ins, cb.call(ins), cb.name_in(), cb.name_out())
+    assert not f.has_free()
+    return f
+
+
+def kernel_source(spec) -> str:
+    """C source of the compiled adaptive kernel: the five Functions plus the loop driver."""
+    from .fastpath import reference_samples
+
+    parts = adaptive_functions(spec)
+    fns, nz, nx, ns = parts["fns"], parts["nz"], parts["nx"], parts["ns"]
+    cfg = spec.cfg
+    name = spec.label
+    cg = ca.CodeGenerator(name, {"with_header": False, "with_export": True})
+    order = [k for k in ("ctrl", "trial", "sub", "acc", "finish", "init") if fns[k] is not None]
+    cname = {k: f"{name}_{k}" for k in order}
+    for k in order:
+        f = fns[k]
+        cg.add(ca.Function(cname[k], f.sx_in(), f.call(f.sx_in()), f.name_in(), f.name_out(), {"cse": True}))
+    fin = fns["finish"]
+    nfin = fin.n_out()
+    nout = nfin + 1
+    nin = 2 if spec.param_input else 1
+    yd = reference_samples(spec)
+    sp = [f"static const casadi_int {name}_sp_in{k}[] = {{{_sparsity(fin.sparsity_in(1) if k == 0 else fin.sparsity_in(2))}}};"
+          for k in range(nin)]
+    sp += [f"static const casadi_int {name}_sp_out{k}[] = {{{_sparsity(fin.sparsity_out(k))}}};" for k in range(nfin)]
+    sp.append(f"static const casadi_int {name}_sp_out{nfin}[] = {{1, 1, 0, 1, 0}};")
+    out_names = ", ".join(f'"{n}"' for n in parts["names"] + ["substeps"])
+    in_names = ", ".join(f'"{n}"' for n in ["g", "p"][:nin])
+    work = "\n".join(f"  {cname[k]}_work(&a_, &r_, &i_, &w_); if (a_ > a) a = a_; if (r_ > r) r = r_; "
+                     f"if (i_ > iw) iw = i_; if (w_ > w) w = w_;" for k in order)
+    p_arg = "arg[1]" if spec.param_input else "0"
+    if ns:  # the 2n pass with sensitivities from zb into zc/zd (zb stays for a retry); x_2n = its x
+        second = f"""      sc[2] = {cfg.Ts!r} / (2 * n);
+      src_ = zb; zr = zc;
+      for (j = 0; j < 2 * n; ++j) {{
+        sc[1] = sc[0] + (casadi_real)j * sc[2];
+        a[0] = src_; a[1] = sc + 1; a[2] = sc + 2; a[3] = p; r[0] = zr;
+        if ({cname['sub']}(a, r, iw, ws, 0)) return 1;
+        src_ = zr; zr = (zr == zc) ? zd : zc;
+      }}
+      zr = (casadi_real*)src_;
+      xb = zr;"""
+        accept = "    if (zr == zc) zc = zb; else zd = zb;\n    zb = zr;"
+    else:
+        second = f"      if ({name}_run(2 * n, zb, zb + {nx}, sc[0], p, xb, xt, sc, a, r, iw, ws)) return 1;"
+        accept = "    for (q = 0; q < 4; ++q) zb[q] = xb[q];"
+    dead = f"!(zb[{parts['alive']}] > 0)" if parts["alive"] is not None else "0"
+    return "\n".join([cg.dump(), "", *sp, f"""
+static const casadi_int* {name}_sp_ins[{nin}] = {{{', '.join(f'{name}_sp_in{k}' for k in range(nin))}}};
+static const casadi_int* {name}_sp_outs[{nout}] = {{{', '.join(f'{name}_sp_out{k}' for k in range(nout))}}};
+static const char* {name}_names_in[{nin}] = {{{in_names}}};
+static const char* {name}_names_out[{nout}] = {{{out_names}}};
+static const casadi_real {name}_YD[{len(yd)}] = {{{', '.join(repr(float(v)) for v in yd)}}};
+CASADI_SYMBOL_EXPORT casadi_int {name}_n_in(void) {{ return {nin}; }}
+CASADI_SYMBOL_EXPORT casadi_int {name}_n_out(void) {{ return {nout}; }}
+CASADI_SYMBOL_EXPORT const char* {name}_name_in(casadi_int i) {{ return i >= 0 && i < {nin} ? {name}_names_in[i] : 0; }}
+CASADI_SYMBOL_EXPORT const char* {name}_name_out(casadi_int i) {{ return i >= 0 && i < {nout} ? {name}_names_out[i] : 0; }}
+CASADI_SYMBOL_EXPORT const casadi_int* {name}_sparsity_in(casadi_int i) {{ return i >= 0 && i < {nin} ? {name}_sp_ins[i] : 0; }}
+CASADI_SYMBOL_EXPORT const casadi_int* {name}_sparsity_out(casadi_int i) {{ return i >= 0 && i < {nout} ? {name}_sp_outs[i] : 0; }}
+CASADI_SYMBOL_EXPORT int {name}_work(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw, casadi_int* sz_w) {{
+  casadi_int a = 0, r = 0, iw = 0, w = 0, a_, r_, i_, w_;
+{work}
+  if (sz_arg) *sz_arg = {nin} + a;
+  if (sz_res) *sz_res = {nout} + r;
+  if (sz_iw) *sz_iw = iw;
+  if (sz_w) *sz_w = {4 * nz + 21} + w;
+  return 0;
+}}
+static int {name}_run(casadi_int n, const casadi_real* x0, const casadi_real* i, casadi_real tk,
+                      const casadi_real* p, casadi_real* xout, casadi_real* xt, casadi_real* sc,
+                      const casadi_real** a, casadi_real** r, casadi_int* iw, casadi_real* ws) {{
+  casadi_real *cur = xt, *nxt = xout, *tmp;
+  casadi_int j, q;
+  sc[4] = {cfg.Ts!r} / n;
+  for (q = 0; q < 4; ++q) cur[q] = x0[q];
+  for (j = 0; j < n; ++j) {{
+    sc[3] = tk + (casadi_real)j * sc[4];
+    a[0] = cur; a[1] = i; a[2] = sc + 3; a[3] = sc + 4; a[4] = p; r[0] = nxt;
+    if ({cname['trial']}(a, r, iw, ws, 0)) return 1;
+    tmp = cur; cur = nxt; nxt = tmp;
+  }}
+  if (cur != xout) for (q = 0; q < 4; ++q) xout[q] = cur[q];
+  return 0;
+}}
+CASADI_SYMBOL_EXPORT int {name}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {{
+  const casadi_real* g = arg[0];
+  const casadi_real* p = {p_arg};
+  const casadi_real** a = arg + {nin};
+  casadi_real** r = res + {nout};
+  casadi_real *za = w, *zb = w + {nz}, *zc = w + {2 * nz}, *zd = w + {3 * nz}, *zr = zc;
+  casadi_real *xa = w + {4 * nz}, *xb = xa + 4, *xt = xb + 8, *sc = xt + 4;
+  casadi_real *ws = sc + 5, *tmp, err = 0, total = 0;
+  const casadi_real* src_;
+  casadi_int k, j, n, lev, lev0 = 0, q, dead;
+  casadi_real scales[2]; /* s = V0/A1, span = Ps - Pr; sc = (tk, t, h, t_trial, h_trial) */
+  (void)zd; (void)src_; (void)zr; (void)j; (void)tmp;
+  a[0] = p; r[0] = za; r[1] = scales;
+  if ({cname['init']}(a, r, iw, ws, 0)) return 1;
+  for (k = 0; k < {cfg.n_samples}; ++k) {{
+    sc[0] = (casadi_real)k * {cfg.Ts!r};
+    a[0] = za; a[1] = sc; a[2] = g; a[3] = p; r[0] = zb;
+    if ({cname['ctrl']}(a, r, iw, ws, 0)) return 1;
+    dead = {dead};
+    lev = dead ? 0 : lev0;
+    n = (casadi_int){cfg.substeps} << lev;
+    if ({name}_run(n, zb, zb + {nx}, sc[0], p, xa, xt, sc, a, r, iw, ws)) return 1;
+    for (;;) {{
+      xb = xa + 4;
+{second}
+      err = 0;
+      {{ casadi_real d;
+      d = fabs(xb[0] - xa[0]) / scales[0]; if (!(d <= err)) err = d;
+      d = {cfg.Ts!r} * fabs(xb[1] - xa[1]) / scales[0]; if (!(d <= err)) err = d;
+      d = fabs(xb[2] - xa[2]) / scales[1]; if (!(d <= err)) err = d;
+      d = fabs(xb[3] - xa[3]) / scales[1]; if (!(d <= err)) err = d; }}
+      if (dead || !(err > {spec.substep_tol!r}) || lev == {MAX_DOUBLINGS}) break;
+      for (q = 0; q < 4; ++q) xa[q] = xb[q];
+      n *= 2; ++lev;
+    }}
+    lev0 = (lev > 0 && err * {COARSEN!r} < {spec.substep_tol!r}) ? lev - 1 : lev;
+    total += (casadi_real)(2 * n);
+{accept}
+    a[0] = zb; a[1] = {name}_YD + k; a[2] = p; r[0] = za;
+    if ({cname['acc']}(a, r, iw, ws, 0)) return 1;
+  }}
+  a[0] = za; a[1] = g; a[2] = p;
+  for (k = 0; k < {nfin}; ++k) r[k] = res[k];
+  if ({cname['finish']}(a, r, iw, ws, 0)) return 1;
+  if (res[{nfin}]) res[{nfin}][0] = total;
+  return 0;
+}}
+"""])
+
+
+def _sparsity(sp: ca.Sparsity) -> str:
+    vals = [sp.size1(), sp.size2()] + list(sp.colind()) + list(sp.row())
+    return ", ".join(str(int(v)) for v in vals)
