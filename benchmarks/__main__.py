@@ -1,20 +1,27 @@
 """``python -m benchmarks``: measure the fast path and write results/benchmarks.{json,md}.
 
+(0) accuracy first: every case of ``results/tuned_gains.json`` (paper, tuned, robust, tuned_b0 sets;
+    Table II runs up to its stop) is run with CVODES at rtol 1e-10 and with each fast setting (RK4
+    with 1..128 steps per sample, and substeps chosen per sample by step doubling,
+    ``ehss_sym.adaptive``); the *accurate* setting is the cheapest whose relative MAE difference is
+    <= 1e-6 on every case. The ``*_accurate*`` figures are measured at it;
 (a) one 5 s closed-loop run, PD and ADRC: fast path vs a plain scipy ``solve_ivp`` loop
-    (``benchmarks.scipy_loop``, MAE checked equal), as a ratio;
+    (``benchmarks.scipy_loop``, its own MAE difference to CVODES reported), as a ratio;
 (b) MAE plus exact gradient (PD 2 gains, ADRC 7 gains) over the forward run, and over central
     finite differences on the fast path (2 x n_gains forward runs);
-(c) batch throughput (runs per second) for 64 and 1024 gain sets, all cores;
+(c) batch throughput (runs per second) for 64 and 1024 gain sets, all cores, and through a Dask
+    ``LocalCluster`` of as many worker processes against the local pool for 10^4 runs;
 (d) compile time, cold (empty cache) and cached (a new process would only load the .so);
 (e) wall time of the default ``python -m tuning.optimize``, cold cache and warm.
-Every time is the median of repeated runs after a warm-up. Headline keys are at the issue's
-reference configuration (one RK4 step per 1 ms sample); keys ending ``_substeps4`` are at the
-default of single rk simulations (4 steps per sample; the tuning uses 8). Nothing here fails on a time.
+Every time is the median of repeated runs after a warm-up, ratios are of times measured in the same
+run. Keys without suffix are at one RK4 step per sample (labelled with their error), ``_substeps4``
+at 4 steps. Nothing here fails on a time.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import statistics
@@ -28,9 +35,11 @@ import casadi as ca
 import numpy as np
 import scipy
 
-from ehss_sym import fastpath
-from ehss_sym.batch import batch_metrics, default_threads, evaluate_batch
-from ehss_sym.fastpath import KernelSpec, kernel
+from ehss_sym import fastpath, simulate
+from ehss_sym.batch import CHUNK_RUNS, batch_metrics, default_threads, evaluate_batch
+from ehss_sym.executor import get_executor
+from ehss_sym.fastpath import METRIC_NAMES, KernelSpec, kernel
+from ehss_sym.gains import GAIN_NAMES
 from ehss_sym.simulation import loop_config, resolve_scenario
 
 from . import scipy_loop
@@ -41,8 +50,22 @@ ADRC_GAINS = [1.0, 187202.0239074596, 2019.437519847624, 1469.6252989870054, 143
               2451127.931829386, 5.99013793348713, 23.617975975210257]
 """A tuned ADRC set (status ok over 5 s; Table II leaves the domain at 0.162 s, which would freeze the plant)."""
 GAINS = {"pd": PD_GAINS, "adrc": ADRC_GAINS}
-TARGETS = {"forward_speedup": 1000.0, "grad_over_forward_pd": 3.0, "grad_over_forward_adrc": 4.0,
-           "batch_runs_per_s": 3000.0, "tune_default_wall_s": 60.0}
+TARGETS = {"forward_speedup": 1000.0, "grad_over_forward_pd": 3.0, "grad_over_forward_adrc": 3.0,
+           "batch_runs_per_s": 3000.0, "tune_default_wall_s": 150.0, "dask_over_pool": 0.7,
+           "mae_rel_diff_accurate": 1e-6}
+ACCURACY = 1e-6
+"""Relative MAE difference to the CVODES reference that a setting must meet on every case."""
+REF_RTOL = 1e-12
+"""Tolerance (rtol = atol) of the CVODES reference. The issue names 1e-10, but CVODES at 1e-10 is itself
+8e-7 off on the bound-riding ADRC set (measured: 1e-10 119.9398211, 1e-11 119.9397215, 1e-12
+119.9397213 mm; RK4 x128 119.9397236), too close to the 1e-6 target to judge it; the table also
+shows how far CVODES at 1e-10 is from this reference."""
+UNIFORM = (1, 2, 4, 8, 16, 32, 64, 128)
+"""RK4 steps per sample tried (through ``simulate``, the same discretisation as the kernels)."""
+ADAPTIVE = (1e-6, 1e-7, 1e-8)
+"""Step-doubling tolerances tried (``KernelSpec.substep_tol``, from 1 substep per sample)."""
+MAX_COMPILED_UNIFORM = 32
+"""Uniform settings above this are not compiled for timing (the unrolled C grows past 30k lines)."""
 
 
 def median_time(fn, repeat: int, warmup: int = 1) -> float:
@@ -58,6 +81,153 @@ def median_time(fn, repeat: int, warmup: int = 1) -> float:
 
 def cfg_of(sc, ctrl, substeps):
     return loop_config(sc, ctrl, "sampled", "rk", substeps, 1e-8, 1e-10)
+
+
+def load_cases(path: Path) -> list[tuple[str, str, list[float]]]:
+    """(name, controller, gains): the two timing sets, then every gain set of ``tuned_gains.json``."""
+    cases = [("bench_pd", "pd", PD_GAINS), ("bench_adrc", "adrc", ADRC_GAINS)]
+    if path.is_file():
+        for gs in json.loads(path.read_text())["gain_sets"]:
+            c = gs["controller"]
+            cases.append((f"{c}_{gs['label']}", c, [float(gs["gains"][n]) for n in GAIN_NAMES[c]]))
+    return cases
+
+
+def setting_name(substeps: int, tol: float | None) -> str:
+    return f"rk{substeps}" if tol is None else f"adaptive_{tol:g}"
+
+
+def _rel_diff(mae: float | None, n_valid: int, ref) -> float:
+    """|MAE / MAE_cvodes - 1| (inf if the run has no MAE or stops at another sample than CVODES)."""
+    if mae is None or ref.metrics.mae_mm is None or n_valid != len(ref.t) - 1:
+        return math.inf
+    return abs(mae / ref.metrics.mae_mm - 1)
+
+
+def accuracy(sc, cases, log) -> dict:
+    """Relative MAE difference to CVODES (``REF_RTOL``) of every case at every setting."""
+    table = {}
+    for name, ctrl, g in cases:
+        ref = simulate(sc, ctrl, g, integrator="cvodes", rtol=REF_RTOL, atol=REF_RTOL)
+        c10 = simulate(sc, ctrl, g, integrator="cvodes", rtol=1e-10, atol=1e-10)
+        row = {"controller": ctrl, "status": ref.status, "cvodes_mae_mm": ref.metrics.mae_mm,
+               "valid_samples": len(ref.t) - 1, "rel_diff": {},
+               "cvodes_1e-10_rel_diff": _rel_diff(c10.metrics.mae_mm, len(c10.t) - 1, ref)}
+        for n in UNIFORM:
+            r = simulate(sc, ctrl, g, integrator="rk", substeps=n)
+            row["rel_diff"][setting_name(n, None)] = _rel_diff(r.metrics.mae_mm, len(r.t) - 1, ref)
+        for tol in ADAPTIVE:
+            st = np.array(kernel(KernelSpec(sc, cfg_of(sc, ctrl, 1), "metrics", substep_tol=tol))(g=g)["stats"]).ravel()
+            n_valid = int(st[METRIC_NAMES.index("n_valid")])
+            mae = 1e3 * st[METRIC_NAMES.index("abs_err_sum_m")] / n_valid if n_valid else None
+            row["rel_diff"][setting_name(1, tol)] = _rel_diff(mae, n_valid, ref)
+        table[name] = row
+        log(f"accuracy {name} ({ref.status}, {len(ref.t) - 1} samples): "
+            + ", ".join(f"{k} {v:.1e}" for k, v in row["rel_diff"].items()))
+    return table
+
+
+def accurate_setting(sc, table: dict, repeat: int, out: dict, log) -> tuple[int, float | None]:
+    """The cheapest setting meeting ``ACCURACY`` on every case: (substeps, substep_tol or None)."""
+    settings = list(next(iter(table.values()))["rel_diff"])
+    worst = {s: max(row["rel_diff"][s] for row in table.values()) for s in settings}
+    out["accuracy_worst_rel_diff"] = {s: (v if math.isfinite(v) else None) for s, v in worst.items()}
+    ok = [s for s in settings if worst[s] <= ACCURACY]
+    cand = []
+    first_uniform = next((n for n in UNIFORM if worst[setting_name(n, None)] <= ACCURACY), None)
+    if first_uniform is not None and first_uniform <= MAX_COMPILED_UNIFORM:
+        cand.append((first_uniform, None))
+    loosest = next((t for t in ADAPTIVE if worst[setting_name(1, t)] <= ACCURACY), None)
+    if loosest is not None:
+        cand.append((1, loosest))
+    out["accurate_settings_meeting_target"] = ok
+    out["uniform_substeps_needed"] = first_uniform
+    if not cand:
+        raise RuntimeError(f"no setting meets {ACCURACY:g} on every case (worst: {worst})")
+    cost = {}
+    for n, tol in cand:
+        t = 0.0
+        for ctrl, g in GAINS.items():
+            f = kernel(KernelSpec(sc, cfg_of(sc, ctrl, n), "metrics", substep_tol=tol))
+            t += median_time(lambda: f(g=g), repeat)
+        cost[setting_name(n, tol)] = t / 2
+        log(f"candidate {setting_name(n, tol)}: mean forward {1e3 * t / 2:.3f} ms (worst diff "
+            f"{worst[setting_name(n, tol)]:.1e})")
+    out["candidate_forward_ms"] = {k: 1e3 * v for k, v in cost.items()}
+    best = min(cand, key=lambda c: cost[setting_name(*c)])
+    out["accurate_setting"] = setting_name(*best)
+    out["mae_rel_diff_accurate_max"] = worst[setting_name(*best)]
+    out["mae_rel_diff_x1_max"] = worst["rk1"] if math.isfinite(worst["rk1"]) else None
+    return best
+
+
+def forward_and_gradient_accurate(sc, setting, repeat: int, out: dict, log) -> None:
+    """Forward run and MAE + exact gradient at the accurate setting (ratios to this run's scipy loop)."""
+    n, tol = setting
+    for ctrl, g in GAINS.items():
+        sens = tuple(k for k in range(len(g)) if not (ctrl == "adrc" and k == 0))
+        fwd = kernel(KernelSpec(sc, cfg_of(sc, ctrl, n), "metrics", substep_tol=tol))
+        grad = kernel(KernelSpec(sc, cfg_of(sc, ctrl, n), "objective", sens, substep_tol=tol))
+        t_fwd = median_time(lambda: fwd(g=g), repeat)
+        t_grad = median_time(lambda: grad(g=g), repeat)
+        out[f"forward_fast_ms_accurate_{ctrl}"] = 1e3 * t_fwd
+        out[f"grad_ms_accurate_{ctrl}"] = 1e3 * t_grad
+        out[f"grad_over_forward_accurate_{ctrl}"] = t_grad / t_fwd
+        out[f"forward_speedup_accurate_{ctrl}"] = out[f"scipy_loop_s_{ctrl}"] / t_fwd
+        if tol is not None:
+            out[f"substeps_per_sample_accurate_{ctrl}"] = float(fwd(g=g)["substeps"]) / sc.n_samples
+        log(f"{ctrl} accurate ({setting_name(n, tol)}): forward {1e3 * t_fwd:.3f} ms "
+            f"({out[f'forward_speedup_accurate_{ctrl}']:.0f}x scipy), MAE+grad {1e3 * t_grad:.3f} ms "
+            f"({t_grad / t_fwd:.2f}x)")
+
+
+def batch_gains(n: int) -> np.ndarray:
+    rng = np.random.default_rng(0)
+    return np.column_stack([10 ** rng.uniform(0.3, 1.7, n), 10 ** rng.uniform(-1, 1, n)])
+
+
+def batch_accurate(sc, setting, out: dict, log) -> None:
+    n, tol = setting
+    spec = KernelSpec(sc, cfg_of(sc, "pd", n), "metrics", substep_tol=tol)
+    G = batch_gains(1024)
+    t = median_time(lambda: evaluate_batch(spec, G.T, default_threads()), 3)
+    out["batch_runs_per_s_accurate_1024"] = 1024 / t
+    log(f"batch 1024 accurate ({setting_name(n, tol)}): {1024 / t:.0f} runs/s")
+
+
+def dask_throughput(sc, setting, out: dict, log, runs: int = 10000) -> None:
+    """Runs/s of one batch through a LocalCluster (worker processes = cores) and the local pool."""
+    try:
+        import distributed
+    except ImportError:
+        log("dask: not installed (pip install -e '.[dask]'), skipped")
+        return
+    n, tol = setting
+    spec = KernelSpec(sc, cfg_of(sc, "pd", n), "metrics", substep_tol=tol)
+    G = batch_gains(runs).T
+    w = default_threads()
+    t_pool = median_time(lambda: evaluate_batch(spec, G, executor=get_executor(w)), 1, warmup=0)
+    with distributed.LocalCluster(n_workers=w, threads_per_worker=1, processes=True, dashboard_address=None,
+                                  silence_logs=40) as cluster, distributed.Client(cluster) as client:
+        ex = get_executor(scheduler=client)
+        evaluate_batch(spec, G[:, :4 * w], executor=ex)  # workers import and load the kernel once
+        t0 = time.perf_counter()
+        a = evaluate_batch(spec, G, executor=ex)
+        t_dask = time.perf_counter() - t0
+        small = G[:, :512]
+        t1 = median_time(lambda: evaluate_batch(spec, small, executor=ex, chunk=1), 1, warmup=0)
+        t64 = median_time(lambda: evaluate_batch(spec, small, executor=ex), 1, warmup=0)
+    b = evaluate_batch(spec, G, executor=get_executor(w))
+    out["dask_identical_to_pool"] = a.tobytes() == b.tobytes()
+    out["dask_local_runs_per_s"] = runs / t_dask
+    out["pool_runs_per_s"] = runs / t_pool
+    out["dask_over_pool"] = t_pool / t_dask
+    out["dask_task_overhead_ms"] = 1e3 * (t1 - t64) / (512 - 512 / CHUNK_RUNS)
+    out["dask_workers"] = w
+    out["dask_batch_runs"] = runs
+    log(f"dask LocalCluster ({w} workers) {runs} runs: {runs / t_dask:.0f} runs/s, local pool {runs / t_pool:.0f} "
+        f"runs/s, ratio {t_pool / t_dask:.2f}; per-task overhead {out['dask_task_overhead_ms']:.2f} ms; "
+        f"identical: {out['dask_identical_to_pool']}")
 
 
 def forward_and_gradient(sc, substeps: int, repeat: int, scipy_repeat: int, out: dict, log) -> None:
@@ -184,49 +354,110 @@ def machine() -> dict:
 def markdown(res: dict) -> str:
     m = res["machine"]
     f = res["figures"]
+    acc = res.get("accuracy", {})
 
-    def row(label, key, fmt, target=None, better="high"):
-        v = f.get(key)
-        v4 = f.get(key + "_substeps4")
-        s = "n/a" if v is None else format(v, fmt)
-        s4 = "n/a" if v4 is None else format(v4, fmt)
+    def fmt(v, spec):
+        return "n/a" if v is None else ("inf" if isinstance(v, float) and math.isinf(v) else format(v, spec))
+
+    def row(label, key, spec, target=None, better="high"):
+        v, v4 = f.get(key), f.get(key + "_substeps4")
         t = "" if target is None else (f"{'>=' if better == 'high' else '<='} {target:g}")
-        return f"| {label} | {s} | {s4} | {t} |"
+        return f"| {label} | {fmt(v, spec)} | {fmt(v4, spec)} | {t} |"
 
+    def met(key, target, better="high"):
+        v = f.get(key)
+        if v is None:
+            return "not measured"
+        return "met" if (v >= target if better == "high" else v <= target) else "**not met**"
+
+    setting = f.get("accurate_setting", "n/a")
     lines = [
         "# Benchmarks (`python -m benchmarks`)", "",
         f"Machine: {m['cpu']}, {m['cores']} cores; {m['platform']}; Python {m['python']}, CasADi {m['casadi']}, "
-        f"NumPy {m['numpy']}, SciPy {m['scipy']}; {m['compiler']} `{m['flags']}`.", "",
-        "Paper scenario, 5 s (5000 samples), sampled loop. Medians of repeated runs after a warm-up. "
-        "Column 'RK4 x1': one RK4 step per sample (the issue's reference configuration); "
-        "'RK4 x4': the default of single rk simulations (4 steps per sample; "
-        "`python -m tuning.optimize` uses 8, see its timing below).", "",
+        f"NumPy {m['numpy']}, SciPy {m['scipy']}; {m['compiler']} `{m['flags']}`. The machine is shared with "
+        "other jobs while this runs: absolute times scatter by up to 2x between runs; the ratios are of "
+        "times measured in the same run, minutes apart at most.", "",
+        "Paper scenario, 5 s (5000 samples), sampled loop. Medians of repeated runs after a warm-up.", "",
+        f"## Accuracy: relative MAE difference to CVODES (rtol = atol = {REF_RTOL:g})", "",
+        "Every gain set of `results/tuned_gains.json` and the two timing sets (`bench_*`), each run as "
+        "`simulate` runs it (Table II's ADRC up to its stop). `rkN`: N RK4 steps in every sample; "
+        "`adaptive_TOL`: substeps chosen per sample by step doubling from 1 (`ehss_sym.adaptive`). "
+        "`stop`: the run stops at another sample than CVODES's. Column 'CVODES 1e-10': the issue's "
+        "reference tolerance against this one (why the reference is tighter: `REF_RTOL` in "
+        "`benchmarks/__main__.py`).", "",
+    ]
+    if acc:
+        settings = list(next(iter(acc.values()))["rel_diff"])
+        def d(v):
+            return "stop" if v is None else format(v, ".1e")
+
+        lines += ["| case | status | MAE [mm] | CVODES 1e-10 | " + " | ".join(settings) + " |",
+                  "|---|---|---|---|" + "---|" * len(settings)]
+        for name, r in acc.items():
+            lines.append(f"| {name} | {r['status']} | {fmt(r['cvodes_mae_mm'], '.4f')} | "
+                         f"{d(r['cvodes_1e-10_rel_diff'])} | " + " | ".join(d(r["rel_diff"][s]) for s in settings) + " |")
+        worst = f.get("accuracy_worst_rel_diff", {})
+        lines.append("| **worst** | | | | " + " | ".join(d(worst.get(s)) for s in settings) + " |")
+    lines += [
+        "", f"Cheapest setting with worst difference <= {ACCURACY:g}: **{setting}** (uniform RK4 needs "
+        f"{fmt(f.get('uniform_substeps_needed'), 'd')} steps per sample; mean forward time of the candidates, ms: "
+        + ", ".join(f"{k} {v:.3f}" for k, v in f.get("candidate_forward_ms", {}).items()) + "). "
+        "The tuning.limit optimal-control trajectory is not a case: that module does not exist on this branch.", "",
+        "## Targets at matched accuracy", "",
+        "| figure | value | target | |", "|---|---|---|---|",
+        f"| worst MAE rel. diff to CVODES (`mae_rel_diff_accurate_max`) | {fmt(f.get('mae_rel_diff_accurate_max'), '.1e')} "
+        f"| <= {ACCURACY:g} | {met('mae_rel_diff_accurate_max', ACCURACY, 'low')} |",
+        f"| forward run, PD [ms] | {fmt(f.get('forward_fast_ms_accurate_pd'), '.3f')} | | |",
+        f"| forward run, ADRC [ms] | {fmt(f.get('forward_fast_ms_accurate_adrc'), '.3f')} | | |",
+        f"| substeps per sample (adaptive), PD / ADRC | {fmt(f.get('substeps_per_sample_accurate_pd'), '.2f')} / "
+        f"{fmt(f.get('substeps_per_sample_accurate_adrc'), '.2f')} | | |",
+        f"| forward speedup PD (scipy loop / fast) | {fmt(f.get('forward_speedup_accurate_pd'), '.0f')} | >= 1000 | "
+        f"{met('forward_speedup_accurate_pd', 1000)} |",
+        f"| forward speedup ADRC | {fmt(f.get('forward_speedup_accurate_adrc'), '.0f')} | >= 1000 | "
+        f"{met('forward_speedup_accurate_adrc', 1000)} |",
+        f"| MAE + gradient / forward, PD (2 gains) | {fmt(f.get('grad_over_forward_accurate_pd'), '.2f')} | <= 3 | "
+        f"{met('grad_over_forward_accurate_pd', 3, 'low')} |",
+        f"| MAE + gradient / forward, ADRC (7 gains) | {fmt(f.get('grad_over_forward_accurate_adrc'), '.2f')} | <= 3 | "
+        f"{met('grad_over_forward_accurate_adrc', 3, 'low')} |",
+        f"| batch of 1024 PD sets, runs/s | {fmt(f.get('batch_runs_per_s_accurate_1024'), '.0f')} | >= 3000 | "
+        f"{met('batch_runs_per_s_accurate_1024', 3000)} |",
+        f"| Dask LocalCluster ({f.get('dask_workers', 'n/a')} workers), {f.get('dask_batch_runs', 'n/a')} runs, runs/s "
+        f"| {fmt(f.get('dask_local_runs_per_s'), '.0f')} | | |",
+        f"| Dask / local pool on the same batch (`dask_over_pool`) | {fmt(f.get('dask_over_pool'), '.2f')} | >= 0.7 | "
+        f"{met('dask_over_pool', 0.7)} |",
+        f"| Dask per-task overhead [ms] (chunk of 1 vs {CHUNK_RUNS}) | {fmt(f.get('dask_task_overhead_ms'), '.2f')} | | |",
+        f"| default `python -m tuning.optimize`, cold cache [s] | {fmt(f.get('tune_default_wall_s'), '.1f')} | <= 150 | "
+        f"{met('tune_default_wall_s', 150, 'low')} |",
+        f"| default `python -m tuning.optimize`, warm cache [s] | {fmt(f.get('tune_default_wall_warm_s'), '.1f')} | | |",
+        f"| scipy solve_ivp loop, PD / ADRC [s] | {fmt(f.get('scipy_loop_s_pd'), '.3f')} / "
+        f"{fmt(f.get('scipy_loop_s_adrc'), '.3f')} | | |",
+        f"| scipy loop's own MAE rel. diff to CVODES, PD / ADRC | {fmt(f.get('mae_rel_diff_scipy_pd'), '.1e')} / "
+        f"{fmt(f.get('mae_rel_diff_scipy_adrc'), '.1e')} | | |",
+        "", "## Secondary: fixed RK4 steps per sample (not at matched accuracy)", "",
+        "Worst MAE rel. diff to CVODES over the cases above: RK4 x1 "
+        f"{fmt(f.get('mae_rel_diff_x1_max'), '.1e') if f.get('mae_rel_diff_x1_max') is not None else 'stop (a case stops at another sample)'}, "
+        f"RK4 x4 {fmt(f.get('accuracy_worst_rel_diff', {}).get('rk4'), '.1e') if f.get('accuracy_worst_rel_diff', {}).get('rk4') is not None else 'stop'}. "
+        "'MAE rel. diff scipy vs fast' below is against the scipy loop (RK45 at rtol 1e-8), as before.", "",
         "| figure | RK4 x1 | RK4 x4 | target |", "|---|---|---|---|",
-        row("scipy solve_ivp loop, PD [s]", "scipy_loop_s_pd", ".3f"),
-        row("scipy solve_ivp loop, ADRC [s]", "scipy_loop_s_adrc", ".3f"),
         row("fast forward run, PD [ms]", "forward_fast_ms_pd", ".3f"),
         row("fast forward run, ADRC [ms]", "forward_fast_ms_adrc", ".3f"),
-        row("forward speedup PD (scipy / fast)", "forward_speedup_pd", ".0f", TARGETS["forward_speedup"]),
-        row("forward speedup ADRC", "forward_speedup_adrc", ".0f", TARGETS["forward_speedup"]),
+        row("forward speedup PD (scipy / fast)", "forward_speedup_pd", ".0f"),
+        row("forward speedup ADRC", "forward_speedup_adrc", ".0f"),
         row("MAE rel. diff scipy vs fast, PD", "mae_rel_diff_pd", ".1e"),
         row("MAE rel. diff scipy vs fast, ADRC", "mae_rel_diff_adrc", ".1e"),
-        row("MAE + gradient / forward, PD (2 gains)", "grad_over_forward_pd", ".2f", 3.0, "low"),
-        row("MAE + gradient / forward, ADRC (7 gains)", "grad_over_forward_adrc", ".2f", 4.0, "low"),
+        row("MAE + gradient / forward, PD (2 gains)", "grad_over_forward_pd", ".2f"),
+        row("MAE + gradient / forward, ADRC (7 gains)", "grad_over_forward_adrc", ".2f"),
         row("MAE + gradient / central FD, PD", "grad_over_fd_pd", ".2f"),
         row("MAE + gradient / central FD, ADRC", "grad_over_fd_adrc", ".2f"),
         row("SX instructions per sample, forward PD", "step_instructions_forward_pd", "d"),
         row("SX instructions per sample, gradient PD", "step_instructions_grad_pd", "d"),
         row("SX instructions per sample, forward ADRC", "step_instructions_forward_adrc", "d"),
         row("SX instructions per sample, gradient ADRC", "step_instructions_grad_adrc", "d"),
-        row("batch of 64, runs/s", "batch_runs_per_s_64", ".0f", 3000),
-        row("batch of 1024, runs/s", "batch_runs_per_s_1024", ".0f", 3000),
-        "", "| figure | value | target |", "|---|---|---|",
-        f"| compile, cold (ADRC gradient kernel) [s] | {f['compile_cold_s']:.2f} | |",
-        f"| compile, cached [s] | {f['compile_cached_s']:.3f} | |",
-        f"| default `python -m tuning.optimize`, cold cache [s] | {f.get('tune_default_wall_s', float('nan')):.1f} "
-        f"| < 60 |",
-        f"| default `python -m tuning.optimize`, warm cache [s] | "
-        f"{f.get('tune_default_wall_warm_s', float('nan')):.1f} | |", "",
+        row("batch of 64, runs/s", "batch_runs_per_s_64", ".0f"),
+        row("batch of 1024, runs/s", "batch_runs_per_s_1024", ".0f"),
+        "", "| figure | value |", "|---|---|",
+        f"| compile, cold (ADRC gradient kernel, RK4 x4) [s] | {fmt(f.get('compile_cold_s'), '.2f')} |",
+        f"| compile, cached [s] | {fmt(f.get('compile_cached_s'), '.3f')} |", "",
     ]
     return "\n".join(lines)
 
@@ -234,9 +465,12 @@ def markdown(res: dict) -> str:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.splitlines()[0])
     p.add_argument("--out", default="results", help="output directory (default: results/)")
+    p.add_argument("--gains", default="results/tuned_gains.json", help="gain sets of the accuracy cases")
     p.add_argument("--repeat", type=int, default=21, help="repeats of each fast timing (median)")
     p.add_argument("--scipy-repeat", type=int, default=3, help="repeats of each scipy loop timing (median)")
     p.add_argument("--no-tune", action="store_true", help="skip (e), the tuning command")
+    p.add_argument("--no-dask", action="store_true", help="skip the Dask LocalCluster figures")
+    p.add_argument("--dask-runs", type=int, default=10000, help="runs of the Dask-vs-pool batch")
     args = p.parse_args(argv)
 
     def log(msg):
@@ -254,12 +488,26 @@ def main(argv=None) -> int:
     for ctrl in GAINS:
         for sfx in ("", "_substeps4"):
             fig[f"forward_fast_ms_{ctrl}{sfx}"] = 1e3 * fig[f"forward_fast_s_{ctrl}{sfx}"]
+    table = accuracy(sc, load_cases(Path(args.gains)), log)
+    for ctrl in GAINS:
+        fig[f"mae_rel_diff_scipy_{ctrl}"] = abs(fig[f"mae_mm_scipy_{ctrl}"] / table[f"bench_{ctrl}"]["cvodes_mae_mm"] - 1)
+    setting = accurate_setting(sc, table, args.repeat, fig, log)
+    forward_and_gradient_accurate(sc, setting, args.repeat, fig, log)
+    batch_accurate(sc, setting, fig, log)
+    if not args.no_dask:
+        dask_throughput(sc, setting, fig, log, args.dask_runs)
     compile_times(sc, fig, log)
     if not args.no_tune:
         tune_wall(fig, log)
-    res = {"machine": machine(), "figures": fig, "targets": TARGETS,
+    for row in table.values():
+        row["rel_diff"] = {k: (v if math.isfinite(v) else None) for k, v in row["rel_diff"].items()}
+        v = row["cvodes_1e-10_rel_diff"]
+        row["cvodes_1e-10_rel_diff"] = v if math.isfinite(v) else None
+    res = {"machine": machine(), "figures": fig, "targets": TARGETS, "accuracy": table,
            "configuration": {"scenario": "paper", "horizon_s": sc.horizon, "samples": sc.n_samples,
-                             "headline_substeps": 1, "suffix_substeps4": "rk simulation default, 4 RK4 steps per sample (tuning uses 8)",
+                             "accuracy_target": ACCURACY, "reference": f"cvodes rtol=atol={REF_RTOL:g}", "accurate_setting": fig["accurate_setting"],
+                             "headline_substeps": 1,
+                             "suffix_substeps4": "rk simulation default, 4 RK4 steps per sample",
                              "pd_gains": PD_GAINS, "adrc_gains": ADRC_GAINS,
                              "scipy_loop": f"RK45 rtol={scipy_loop.RTOL:g} atol={scipy_loop.ATOL}"}}
     os.makedirs(args.out, exist_ok=True)

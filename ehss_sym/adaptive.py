@@ -95,7 +95,7 @@ def adaptive_functions(spec) -> dict:
     nx = len(cfg.state_names)
     ng = len(GAIN_NAMES[cfg.controller])
     objective = spec.kind == "objective"
-    na = fp.OBJECTIVE_ACC if objective else fp.METRICS_ACC
+    na = fp.objective_acc_size(spec) if objective else fp.METRICS_ACC
     nzb = nx + 1 + na
     ns = len(spec.sens)
     nz = nzb * (1 + ns)
@@ -158,7 +158,7 @@ def adaptive_functions(spec) -> dict:
     else:
         outs, names = [fp.metrics_outputs(acc, cfg.n_samples)], ["stats"]
     finish = ca.Function("ad_finish", [Z, g] + pin, outs, ["Z", "g"] + pname, names, opts)
-    Z0 = X0 + [0.0] + (fp.objective_acc0() if objective else fp.metrics_acc0(X0)) + [0.0] * (nzb * ns)
+    Z0 = X0 + [0.0] + (fp.objective_acc0(spec) if objective else fp.metrics_acc0(X0)) + [0.0] * (nzb * ns)
     s, Ps, Pr = fp._limits(spec, p)
     scales = ca.vertcat(s, Ps - Pr)
     if spec.param_input:

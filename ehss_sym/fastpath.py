@@ -73,6 +73,8 @@ KS_NAMES: tuple[str, ...] = ("y/s", "-y/s", "(P1-Pr)/span", "-(P1-Pr)/span", "(P
                              "i", "-i")
 """The 8 path quantities q of the ``objective`` kernel's ``ks``/``qmax`` outputs, s = V0/A1 [m],
 span = Ps - Pr [Pa]; y, P1, P2 at t_1..t_N, i the currents i_0..i_{N-1} (i_k held over one sample)."""
+KS_CUTOFF = 60.0
+"""Terms exp(-KS_CUTOFF) = 8.7e-27 and below are dropped from the KS sums (``_ks_update``)."""
 KS_RHO = 200.0
 """Default KS sharpness: KS - max q <= log(5000)/200 = 0.043 on a 5 s run at 1 kHz."""
 SENS_METHODS: tuple[str, ...] = ("auto", "forward", "plant_jacobian")
@@ -190,9 +192,11 @@ class KernelSpec:
     compiled kernel serves every plant of the same structure (``structure``). The reference stays
     baked in (it is part of the key): p's ``yd_amp``/``yd_freq`` entries are replaced by the
     scenario's. The initial pressures of rule R7 are computed from p."""
-    ks_rho: float = KS_RHO
+    ks_rho: float | None = KS_RHO
     """Sharpness rho of the Kreisselmeier-Steinhauser aggregates of the ``objective`` kind [-]:
-    KS(q) = (1/rho) log sum_k exp(rho q_k) lies in [max q, max q + log(N)/rho]."""
+    KS(q) = (1/rho) log sum_k exp(rho q_k) lies in [max q, max q + log(N)/rho]. None: no KS
+    states and no ``ks``/``qmax``/``dks`` outputs (measured: the aggregates double the ADRC
+    gradient at one RK4 step per sample, 1.57 -> 3.05 ms CPU, and add ~10 % at 8 steps)."""
     substep_tol: float | None = None
     """None: ``cfg.substeps`` RK4 steps in every sample. A number (sampled mode): the substeps of
     each sample are chosen by step doubling from ``cfg.substeps`` up until two resolutions agree
@@ -210,8 +214,9 @@ class KernelSpec:
         if self.resolved_method == "plant_jacobian" and self.cfg.mode != "sampled":
             raise InputError("sens_method 'plant_jacobian' needs the sampled mode")
         rho = self.ks_rho
-        if isinstance(rho, bool) or not isinstance(rho, (int, float)) or not math.isfinite(rho) or rho <= 0:
-            raise InputError(f"ks_rho must be a finite number > 0, got {rho!r}")
+        if rho is not None and (isinstance(rho, bool) or not isinstance(rho, (int, float)) or not math.isfinite(rho)
+                                or rho <= 0):
+            raise InputError(f"ks_rho must be a finite number > 0 or None, got {rho!r}")
         tol = self.substep_tol
         if tol is not None:
             if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not math.isfinite(tol) or tol <= 0:
@@ -231,7 +236,7 @@ class KernelSpec:
         s = "".join(str(k) for k in self.sens)
         m = {"forward": "f", "plant_jacobian": "j"}[self.resolved_method]
         return (f"ehss_{self.kind}_{c.controller}_{c.mode[0]}{c.substeps}_{c.n_samples}" + (f"_d{s}{m}" if s else "")
-                + ("_p" if self.param_input else "")
+                + ("_p" if self.param_input else "") + ("_noks" if self.ks_rho is None and self.kind == "objective" else "")
                 + ("" if self.substep_tol is None else "_a" + format(self.substep_tol, ".3g").replace("-", "m")
                    .replace(".", "p").replace("+", "")))
 
@@ -280,12 +285,17 @@ def ks_quantities(y, P1, P2, i, s, Ps, Pr):
 
 
 def _ks_update(m, S, q, rho):
-    """Streaming log-sum-exp: m+ = max(m, q), S+ = S exp(rho (m - m+)) + exp(rho (q - m+)).
-
-    Both exponents are <= 0 (no overflow); with m = -inf, S = 0 at the start no infinity enters an
-    arithmetic operation. KS = m + log(S)/rho (smooth in the q_k whatever branch fmax takes)."""
-    m_next = ca.fmax(m, q)
-    return m_next, S * ca.exp(rho * (m - m_next)) + ca.exp(rho * (q - m_next))
+    """Streaming log-sum-exp: m+ = max(m, q) and S+ = sum_k exp(rho (q_k - m+)), one exp per update:
+    E = exp(-rho |q - m|) is exp(rho (m - q)) when q > m (then S+ = S E + 1) and exp(rho (q - m))
+    otherwise (S+ = S + E). The exponent is <= 0 (no overflow); with m = -inf, S = 0 at the start,
+    E = 0 and no infinity enters a product. KS = m + log(S)/rho, smooth in the q_k across the branch.
+    E below exp(-KS_CUTOFF) is taken as 0: S >= 1 and S <= N, so that changes S by < N e^-60 < 1e-22
+    relative, far below rounding, and keeps subnormal numbers (measured: they made the ADRC x1
+    gradient 3.7x slower) out of the sensitivities."""
+    up = q > m
+    a = ca.fmax(-rho * ca.fabs(q - m), -KS_CUTOFF)
+    E = ca.if_else(a > -KS_CUTOFF, ca.exp(a), 0)
+    return ca.if_else(up, q, m), ca.if_else(up, S * E + 1, S + E)
 
 
 def _objective_acc_step(spec: KernelSpec, n_acc: int) -> ca.Function:
@@ -297,14 +307,15 @@ def _objective_acc_step(spec: KernelSpec, n_acc: int) -> ca.Function:
     ydn, p = ca.SX.sym("yd_next"), ca.SX.sym("p", len(P_NAMES))
     e = ydn - xn[0]
     parts = [acc[0] + ca.sqrt(e**2 + EPS_M**2), _extreme_update(acc[1:7], [xn[0], xn[2], xn[3]])]
-    s, Ps, Pr = _limits(spec, p)
-    q = ks_quantities(xn[0], xn[2], xn[3], i, s, Ps, Pr)
-    ms, Ss = [], []
-    for j in range(len(KS_NAMES)):
-        mj, Sj = _ks_update(acc[7 + j], acc[7 + len(KS_NAMES) + j], q[j], spec.ks_rho)
-        ms.append(mj)
-        Ss.append(Sj)
-    parts += [ca.vertcat(*ms), ca.vertcat(*Ss)]
+    if spec.ks_rho is not None:
+        s, Ps, Pr = _limits(spec, p)
+        q = ks_quantities(xn[0], xn[2], xn[3], i, s, Ps, Pr)
+        ms, Ss = [], []
+        for j in range(len(KS_NAMES)):
+            mj, Sj = _ks_update(acc[7 + j], acc[7 + len(KS_NAMES) + j], q[j], spec.ks_rho)
+            ms.append(mj)
+            Ss.append(Sj)
+        parts += [ca.vertcat(*ms), ca.vertcat(*Ss)]
     f = ca.Function("objective_acc", [acc, xn, i, ydn, p], [ca.vertcat(*parts)],
                     ["acc", "xn", "i", "yd_next", "p"], ["acc_next"])
     assert not f.has_free()
@@ -339,9 +350,10 @@ def _plant_jacobian_sensitivity(cfg: LoopConfig, p, Z, S, E, g, tk, ydn, nx: int
     Sa_s, Sxn_s, Si_s = (ca.SX.sym("Sa", an.numel(), S.size2()), ca.SX.sym("Sxn", 4, S.size2()),
                          ca.SX.sym("Si", 1, S.size2()))
     # surrogate and extremes (no i) apart from the KS states, as before the KS states existed
-    d_base = ca.jtimes(acc_next[:7], ca.vertcat(an[:7], xn_sym), ca.vertcat(Sa_s[:7, :], Sxn_s))
-    d_ks = ca.jtimes(acc_next[7:], ca.vertcat(an[7:], xn_sym, i_s), ca.vertcat(Sa_s[7:, :], Sxn_s, Si_s))
-    dacc = ca.Function("acc_sens", [an, xn_sym, i_s, yd_s, ps, Sa_s, Sxn_s, Si_s], [ca.vertcat(d_base, d_ks)])
+    d_acc = [ca.jtimes(acc_next[:7], ca.vertcat(an[:7], xn_sym), ca.vertcat(Sa_s[:7, :], Sxn_s))]
+    if acc.numel() > 7:
+        d_acc.append(ca.jtimes(acc_next[7:], ca.vertcat(an[7:], xn_sym, i_s), ca.vertcat(Sa_s[7:, :], Sxn_s, Si_s)))
+    dacc = ca.Function("acc_sens", [an, xn_sym, i_s, yd_s, ps, Sa_s, Sxn_s, Si_s], [ca.vertcat(*d_acc)])
     Sacc_next = dacc(acc, xn, i, ydn, p, Sacc, Sx_next, Si)
     return ca.vertcat(Sx_next, Sc_next, Sacc_next)
 
@@ -415,20 +427,22 @@ def metrics_outputs(acc, n_samples: int):
     return ca.vertcat(1e3 * acc[0] / n_samples, acc[1], acc[2], acc[4], acc[5:12])
 
 
-def objective_acc0() -> list:
+def objective_acc0(spec: KernelSpec) -> list:
     """Initial accumulators of the ``objective`` kernel: sum 0, extremes +-inf, KS m = -inf, S = 0."""
-    return [0.0] + [-math.inf, math.inf] * 3 + [-math.inf] * len(KS_NAMES) + [0.0] * len(KS_NAMES)
+    ks = [] if spec.ks_rho is None else [-math.inf] * len(KS_NAMES) + [0.0] * len(KS_NAMES)
+    return [0.0] + [-math.inf, math.inf] * 3 + ks
 
 
-OBJECTIVE_ACC = 7 + 2 * len(KS_NAMES)
-"""Accumulators of the ``objective`` kernel: surrogate sum, 6 extremes, 8 KS maxima m, 8 KS sums S."""
+def objective_acc_size(spec: KernelSpec) -> int:
+    """Accumulators of the ``objective`` kernel: surrogate sum, 6 extremes[, 8 KS maxima m, 8 KS sums S]."""
+    return 7 + (0 if spec.ks_rho is None else 2 * len(KS_NAMES))
 METRICS_ACC = 12
 """Accumulators of the ``metrics`` kernel (``metrics_acc_step``)."""
 
 
 def objective_outputs(spec: KernelSpec, acc, Sacc, p) -> tuple[list, list]:
     """(outputs, names) of the ``objective`` kernel from the final accumulators (and their
-    sensitivities Sacc, OBJECTIVE_ACC x n_sens, or None): J, c, ks, qmax[, dJ, dc, dks]."""
+    sensitivities Sacc, n_acc x n_sens, or None): J, c[, ks, qmax][, dJ, dc[, dks]]."""
     s, Ps, Pr = _limits(spec, p)
     span = Ps - Pr
     nks = len(KS_NAMES)
@@ -436,6 +450,12 @@ def objective_outputs(spec: KernelSpec, acc, Sacc, p) -> tuple[list, list]:
     hi_lo = acc[1:7]
     c = ca.vertcat((hi_lo[0] - s) / s, (-hi_lo[1] - s) / s, (hi_lo[2] - Ps) / span,
                    (Pr - hi_lo[3]) / span, (hi_lo[4] - Ps) / span, (Pr - hi_lo[5]) / span)
+    if spec.ks_rho is None:
+        outs, names = [J, c], ["J", "c"]
+        if Sacc is not None:
+            outs += [ca.jtimes(J, acc, Sacc), ca.jtimes(c, acc, Sacc)]
+            names += ["dJ", "dc"]
+        return outs, names
     m, Ssum = acc[7:7 + nks], acc[7 + nks:]
     ks = m + ca.log(Ssum) / spec.ks_rho
     outs, names = [J, c, ks, m], ["J", "c", "ks", "qmax"]
@@ -460,12 +480,12 @@ def kernel_functions(spec: KernelSpec) -> tuple[ca.Function, ca.Function, object
     X0 = initial_kernel_state(spec, p)
     g, tk, ydn = ca.SX.sym("g", ng), ca.SX.sym("tk"), ca.SX.sym("yd_next")
     if spec.kind == "objective":
-        acc_step = _objective_acc_step(spec, OBJECTIVE_ACC)
-        Z = ca.SX.sym("Z", nx + OBJECTIVE_ACC)
+        acc_step = _objective_acc_step(spec, objective_acc_size(spec))
+        Z = ca.SX.sym("Z", nx + objective_acc_size(spec))
         X = Z[:nx]
         Xn, i = sample(X, tk, g, p)
         Zn = ca.vertcat(Xn, acc_step(Z[nx:], Xn[:4], i, ydn, p))
-        Z0 = X0 + objective_acc0()
+        Z0 = X0 + objective_acc0(spec)
         ns = len(spec.sens)
         if ns:
             S = ca.SX.sym("S", Z.numel(), ns)

@@ -369,3 +369,19 @@ def test_adaptive_rejects_the_continuous_mode_and_bad_tolerances():
     for bad in (0.0, -1.0, float("nan"), True):
         with pytest.raises(Exception, match="substep_tol"):
             KernelSpec(sc, loop_config(sc, "pd", "sampled", "rk", 1), substep_tol=bad)
+
+
+@pytest.mark.parametrize("controller, horizon, g, sens", [("pd", 0.2, PD_G, (0, 1)),
+                                                          ("adrc", 0.05, ADRC_G, tuple(range(1, 8)))])
+def test_ks_rho_none_drops_the_aggregates_and_keeps_the_rest(controller, horizon, g, sens):
+    """ks_rho=None: outputs J, c, dJ, dc only, equal to the default kernel's (1e-13 relative, floor 1e-12),
+    uniform and adaptive."""
+    for tol in (None, 1e-7):
+        sc = resolve_scenario("paper", horizon)
+        cfg = loop_config(sc, controller, "sampled", "rk", 4 if tol is None else 1)
+        a = kernel(KernelSpec(sc, cfg, "objective", sens, substep_tol=tol))(g=g)
+        f = kernel(KernelSpec(sc, cfg, "objective", sens, ks_rho=None, substep_tol=tol))
+        assert [n for n in f.name_out() if n != "substeps"] == ["J", "c", "dJ", "dc"]
+        b = f(g=g)
+        for n in ("J", "c", "dJ", "dc"):
+            assert rel(np.array(b[n]), np.array(a[n]), 1e-12) <= 1e-13, n
