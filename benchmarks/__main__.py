@@ -79,6 +79,21 @@ def median_time(fn, repeat: int, warmup: int = 1) -> float:
     return statistics.median(ts)
 
 
+def paired_cpu_times(fns, repeat: int, warmup: int = 1) -> list[float]:
+    """Median CPU time (``time.process_time``) of each function, measured in alternation, so a load
+    change on the shared machine hits all of them alike (single-process figures only)."""
+    for _ in range(warmup):
+        for fn in fns:
+            fn()
+    ts = [[] for _ in fns]
+    for _ in range(repeat):
+        for k, fn in enumerate(fns):
+            t0 = time.process_time()
+            fn()
+            ts[k].append(time.process_time() - t0)
+    return [statistics.median(t) for t in ts]
+
+
 def cfg_of(sc, ctrl, substeps):
     return loop_config(sc, ctrl, "sampled", "rk", substeps, 1e-8, 1e-10)
 
@@ -149,7 +164,7 @@ def accurate_setting(sc, table: dict, repeat: int, out: dict, log) -> tuple[int,
         t = 0.0
         for ctrl, g in GAINS.items():
             f = kernel(KernelSpec(sc, cfg_of(sc, ctrl, n), "metrics", substep_tol=tol))
-            t += median_time(lambda: f(g=g), repeat)
+            t += paired_cpu_times([lambda: f(g=g)], repeat)[0]
         cost[setting_name(n, tol)] = t / 2
         log(f"candidate {setting_name(n, tol)}: mean forward {1e3 * t / 2:.3f} ms (worst diff "
             f"{worst[setting_name(n, tol)]:.1e})")
@@ -161,22 +176,28 @@ def accurate_setting(sc, table: dict, repeat: int, out: dict, log) -> tuple[int,
     return best
 
 
-def forward_and_gradient_accurate(sc, setting, repeat: int, out: dict, log) -> None:
-    """Forward run and MAE + exact gradient at the accurate setting (ratios to this run's scipy loop)."""
+def forward_and_gradient_accurate(sc, setting, repeat: int, scipy_repeat: int, out: dict, log) -> None:
+    """Forward run and MAE + exact gradient at the accurate setting, as CPU-time ratios measured in
+    alternation: gradient vs forward, and the scipy loop vs the forward run (one scipy run, then
+    five fast runs, ``scipy_repeat`` times; the median ratio)."""
     n, tol = setting
     for ctrl, g in GAINS.items():
         sens = tuple(k for k in range(len(g)) if not (ctrl == "adrc" and k == 0))
         fwd = kernel(KernelSpec(sc, cfg_of(sc, ctrl, n), "metrics", substep_tol=tol))
         grad = kernel(KernelSpec(sc, cfg_of(sc, ctrl, n), "objective", sens, substep_tol=tol))
-        t_fwd = median_time(lambda: fwd(g=g), repeat)
-        t_grad = median_time(lambda: grad(g=g), repeat)
+        t_fwd, t_grad = paired_cpu_times([lambda: fwd(g=g), lambda: grad(g=g)], repeat)
+        ratios = []
+        for _ in range(max(1, scipy_repeat)):
+            t_sp, = paired_cpu_times([lambda: scipy_loop.run(sc, ctrl, g)], 1, warmup=0)
+            t_f, = paired_cpu_times([lambda: fwd(g=g)], 5, warmup=0)
+            ratios.append(t_sp / t_f)
         out[f"forward_fast_ms_accurate_{ctrl}"] = 1e3 * t_fwd
         out[f"grad_ms_accurate_{ctrl}"] = 1e3 * t_grad
         out[f"grad_over_forward_accurate_{ctrl}"] = t_grad / t_fwd
-        out[f"forward_speedup_accurate_{ctrl}"] = out[f"scipy_loop_s_{ctrl}"] / t_fwd
+        out[f"forward_speedup_accurate_{ctrl}"] = statistics.median(ratios)
         if tol is not None:
             out[f"substeps_per_sample_accurate_{ctrl}"] = float(fwd(g=g)["substeps"]) / sc.n_samples
-        log(f"{ctrl} accurate ({setting_name(n, tol)}): forward {1e3 * t_fwd:.3f} ms "
+        log(f"{ctrl} accurate ({setting_name(n, tol)}): forward {1e3 * t_fwd:.3f} ms CPU "
             f"({out[f'forward_speedup_accurate_{ctrl}']:.0f}x scipy), MAE+grad {1e3 * t_grad:.3f} ms "
             f"({t_grad / t_fwd:.2f}x)")
 
@@ -377,7 +398,11 @@ def markdown(res: dict) -> str:
         f"NumPy {m['numpy']}, SciPy {m['scipy']}; {m['compiler']} `{m['flags']}`. The machine is shared with "
         "other jobs while this runs: absolute times scatter by up to 2x between runs; the ratios are of "
         "times measured in the same run, minutes apart at most.", "",
-        "Paper scenario, 5 s (5000 samples), sampled loop. Medians of repeated runs after a warm-up.", "",
+        "Paper scenario, 5 s (5000 samples), sampled loop. Medians of repeated runs after a warm-up. "
+        "The figures at matched accuracy of one process (forward, gradient, scipy loop) are CPU times "
+        "(`time.process_time`) measured in alternation, so that the ratios hold under the load; batch "
+        "and Dask figures are wall times on all cores (they suffer the load in full). The secondary "
+        "table keeps the wall-time method of earlier runs.", "",
         f"## Accuracy: relative MAE difference to CVODES (rtol = atol = {REF_RTOL:g})", "",
         "Every gain set of `results/tuned_gains.json` and the two timing sets (`bench_*`), each run as "
         "`simulate` runs it (Table II's ADRC up to its stop). `rkN`: N RK4 steps in every sample; "
@@ -492,7 +517,7 @@ def main(argv=None) -> int:
     for ctrl in GAINS:
         fig[f"mae_rel_diff_scipy_{ctrl}"] = abs(fig[f"mae_mm_scipy_{ctrl}"] / table[f"bench_{ctrl}"]["cvodes_mae_mm"] - 1)
     setting = accurate_setting(sc, table, args.repeat, fig, log)
-    forward_and_gradient_accurate(sc, setting, args.repeat, fig, log)
+    forward_and_gradient_accurate(sc, setting, args.repeat, args.scipy_repeat, fig, log)
     batch_accurate(sc, setting, fig, log)
     if not args.no_dask:
         dask_throughput(sc, setting, fig, log, args.dask_runs)
