@@ -184,8 +184,10 @@ def forward_and_gradient_accurate(sc, setting, repeat: int, scipy_repeat: int, o
     for ctrl, g in GAINS.items():
         sens = tuple(k for k in range(len(g)) if not (ctrl == "adrc" and k == 0))
         fwd = kernel(KernelSpec(sc, cfg_of(sc, ctrl, n), "metrics", substep_tol=tol))
-        grad = kernel(KernelSpec(sc, cfg_of(sc, ctrl, n), "objective", sens, substep_tol=tol))
-        t_fwd, t_grad = paired_cpu_times([lambda: fwd(g=g), lambda: grad(g=g)], repeat)
+        grad = kernel(KernelSpec(sc, cfg_of(sc, ctrl, n), "objective", sens, ks_rho=None, substep_tol=tol))
+        grad_ks = kernel(KernelSpec(sc, cfg_of(sc, ctrl, n), "objective", sens, substep_tol=tol))
+        t_fwd, t_grad, t_ks = paired_cpu_times([lambda: fwd(g=g), lambda: grad(g=g), lambda: grad_ks(g=g)], repeat)
+        out[f"grad_ks_over_forward_accurate_{ctrl}"] = t_ks / t_fwd
         ratios = []
         for _ in range(max(1, scipy_repeat)):
             t_sp, = paired_cpu_times([lambda: scipy_loop.run(sc, ctrl, g)], 1, warmup=0)
@@ -444,6 +446,9 @@ def markdown(res: dict) -> str:
         f"{met('grad_over_forward_accurate_pd', 3, 'low')} |",
         f"| MAE + gradient / forward, ADRC (7 gains) | {fmt(f.get('grad_over_forward_accurate_adrc'), '.2f')} | <= 3 | "
         f"{met('grad_over_forward_accurate_adrc', 3, 'low')} |",
+        f"| ... plus the 8 KS aggregates and their gradients (the tuner's kernel), PD / ADRC | "
+        f"{fmt(f.get('grad_ks_over_forward_accurate_pd'), '.2f')} / {fmt(f.get('grad_ks_over_forward_accurate_adrc'), '.2f')} "
+        "| | |",
         f"| batch of 1024 PD sets, runs/s | {fmt(f.get('batch_runs_per_s_accurate_1024'), '.0f')} | >= 3000 | "
         f"{met('batch_runs_per_s_accurate_1024', 3000)} |",
         f"| Dask LocalCluster ({f.get('dask_workers', 'n/a')} workers), {f.get('dask_batch_runs', 'n/a')} runs, runs/s "
