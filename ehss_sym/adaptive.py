@@ -28,7 +28,6 @@ runs the same Functions from a Python loop (a ``casadi.Callback``; slow, same nu
 """
 from __future__ import annotations
 
-import math
 from functools import lru_cache
 
 import casadi as ca
@@ -89,7 +88,7 @@ def adaptive_functions(spec) -> dict:
     """
     from . import fastpath as fp
 
-    cfg, sc = spec.cfg, spec.scenario
+    cfg = spec.cfg
     p_in, p = fp.kernel_parameters(spec)
     X0 = fp.initial_kernel_state(spec, p)
     nx = len(cfg.state_names)

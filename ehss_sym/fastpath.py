@@ -29,6 +29,8 @@ Kernels (``kind``):
 With ``KernelSpec.param_input`` the kernel takes the parameter vector p (``plant.P_NAMES``) as a
 second input ``p`` instead of folding the scenario's numbers in: one kernel per structure
 (``KernelSpec.structure``) serves every plant of an uncertainty set or a Monte Carlo sweep.
+With ``KernelSpec.substep_tol`` the RK4 substeps of each sample are chosen by step doubling
+(``ehss_sym.adaptive``: its own C driver and VM fallback, the same outputs plus ``substeps``).
 """
 from __future__ import annotations
 

@@ -5,6 +5,10 @@
 
 - ``rk``:     fixed-step classical RK4 with ``substeps`` steps per sample (SX, cheap, exact AD);
 - ``cvodes``: SUNDIALS CVODES through ``casadi.integrator`` (BDF, Newton) at ``rtol``/``atol``.
+
+The fast-path kernels can also choose the RK4 substeps of each sample by step doubling
+(``ehss_sym.adaptive``, ``KernelSpec.substep_tol``): near Ps, Pr or an emptying chamber a fixed
+count is either too coarse or wasted on the other samples (``results/benchmarks.md``).
 """
 from __future__ import annotations
 
