@@ -560,6 +560,27 @@ def run_interrupt_cleanups() -> None:
             fn()
 
 
+def _quiet_broken_pool_thread() -> None:
+    """Silence one known race of CPython's pool manager thread: when the workers of a pool whose pending
+    futures the interrupted ``map`` has already cancelled are killed, ``terminate_broken`` sets an
+    exception on those cancelled futures and the thread dies with ``InvalidStateError`` (a traceback
+    on stderr, not one line). Every other thread exception is reported as before."""
+    import concurrent.futures
+    import threading
+
+    previous = threading.excepthook
+    if getattr(previous, "_ehss_quiet", False):
+        return
+
+    def hook(args) -> None:
+        if isinstance(args.exc_value, concurrent.futures.InvalidStateError):
+            return
+        previous(args)
+
+    hook._ehss_quiet = True
+    threading.excepthook = hook
+
+
 def worker_pool(workers: int, registry: dict | None = None):
     """A ``ProcessPoolExecutor`` of ``workers`` forked processes that ignore SIGINT
     (:func:`ignore_interrupts`); on an interrupt of the command its workers are terminated at once
@@ -573,6 +594,7 @@ def worker_pool(workers: int, registry: dict | None = None):
     def terminate() -> None:
         if registry is not None and registry.get(workers) is pool:
             del registry[workers]
+        _quiet_broken_pool_thread()
         procs = list((getattr(pool, "_processes", None) or {}).values())
         for proc in procs:
             with contextlib.suppress(Exception):

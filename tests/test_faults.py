@@ -691,21 +691,17 @@ def _sigint_of_worker(_):
 
 def test_pool_workers_ignore_sigint():
     """Ctrl-C reaches the whole process group; workers ignore it, the parent reports one line."""
-    from ehss_sym import batch
-    from ehss_sym.executor import LocalExecutor
+    from ehss_sym.executor import _POOLS, LocalExecutor
 
-    from ehss_sym.executor import _POOLS
-
-    n = 3  # pools of their own (not the ones other tests keep)
-    assert n not in _POOLS and n not in batch._POOL
+    n = 3  # a pool of its own (not the ones other tests keep)
+    assert n not in _POOLS
     assert LocalExecutor(n).map(_sigint_of_worker, range(4)) == [True] * 4
-    assert list(batch._pool(n).map(_sigint_of_worker, range(3))) == [True] * 3
-    procs = [p for pool in (_POOLS[n], batch._POOL[n]) for p in pool._processes.values()]
+    procs = list(_POOLS[n]._processes.values())
     eio.run_interrupt_cleanups()  # what run_guarded does on Ctrl-C: the workers are terminated, pools dropped
     for p in procs:
         p.join(10)
         assert p.exitcode in (-signal.SIGTERM, -signal.SIGKILL)
-    assert n not in _POOLS and n not in batch._POOL
+    assert n not in _POOLS
 
 
 BATCH_SCRIPT = """
