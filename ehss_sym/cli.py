@@ -175,6 +175,9 @@ def build_parser() -> OneLineArgumentParser:
     parser.add_argument("--scenario", default="paper", metavar="NAME|FILE.toml",
                         help=f"a preset ({', '.join(sorted(PRESETS))}) or a TOML file overriding a preset "
                              "by SPEC names, e.g. 'm = 8.0', 'fs = 500', 'preset = \"paper\"' (default: paper)")
+    parser.add_argument("--set", dest="overrides", default=None, metavar="NAME=VALUE,...",
+                        help="override scenario fields or plant parameters by SPEC name, e.g. m=8.4,beta=1.6e7 "
+                             "(applied after --scenario)")
     parser.add_argument("--controller", choices=CONTROLLERS, default=None,
                         help="the position controller: pd (Eq. 13) or adrc (Eqs. 14, 16, 17) (required)")
     parser.add_argument("--gains", default=None, metavar="NAME=VALUE,...", help=_gains_help())
@@ -227,6 +230,10 @@ def prepare(args: argparse.Namespace) -> dict:
         scenario = load_scenario(args.scenario)
     except OSError as exc:  # e.g. an unreadable file: still the user's input
         raise InputError(f"scenario file {args.scenario!r} cannot be read: {exc.strerror or exc}") from None
+    if args.overrides:
+        from .overrides import apply_overrides, parse_overrides
+
+        scenario = apply_overrides(scenario, parse_overrides(args.overrides))
     if args.horizon is not None:
         try:
             scenario = scenario.with_horizon(args.horizon)

@@ -417,3 +417,20 @@ def test_module_entry_subprocess_json_stdout(tmp_path):
     assert REQUIRED_KEYS <= set(data) and data["status"] == "ok"
     assert "status: ok" in proc.stderr
     assert list(Path(tmp_path).iterdir()) == []
+
+
+def test_set_overrides_match_a_scenario_file(tmp_path, capsys):
+    """``--set m=8.4,Ps=1.8e6`` gives the same JSON numbers as a TOML file with those keys; an unknown
+    name is bad input (exit 2, one line naming it)."""
+    toml = tmp_path / "s.toml"
+    toml.write_text("m = 8.4\nPs = 1.8e6\n")
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    common = ["--controller", "pd", "--horizon", "0.2", "--integrator", "rk", "--quiet"]
+    assert cli.main(common + ["--set", "m=8.4,Ps=1.8e6", "--json", str(a)]) == 0
+    assert cli.main(common + ["--scenario", str(toml), "--json", str(b)]) == 0
+    ja, jb = json.loads(a.read_text()), json.loads(b.read_text())
+    assert ja["mae_mm"] == jb["mae_mm"] and ja["scenario"]["params"] == jb["scenario"]["params"]
+    assert ja["scenario"]["params"]["m"] == 8.4
+    assert cli.main(common + ["--set", "mass=8"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "mass" in err[0]

@@ -51,7 +51,10 @@ from .tuner import tune
 PROG = "optimize"
 SETS = ("tuned", "tuned_b0", "robust")
 DEFAULT_RUNS = 4
-DEFAULT_MAX_ITER = 200
+DEFAULT_MAX_ITER = {"pd": 200, "adrc": 600}
+"""SLSQP iterations per answer, per controller: ADRC's 7-8 log-gains are badly scaled against each other
+and SLSQP's quasi-Newton model needs several hundred iterations there (200 left every ADRC answer at
+its limit, KKT 1e-3 .. 1, on the paper scenario)."""
 DEFAULT_EVALS = {"pd": 600, "adrc": 4000}
 """CMA-ES budget per independent global run (runs, screening included), per controller."""
 ROBUST_EVALS_FACTOR = 0.5
@@ -101,8 +104,8 @@ def build_parser() -> OneLineArgumentParser:
                    help="simulations per global run (default: PD 600, ADRC 4000)")
     p.add_argument("--seed", type=seed_type, default=0,
                    help=f"seed of every randomised part, an integer 0 .. {SEED_MAX} (default 0)")
-    p.add_argument("--max-iter", type=max_iter_type, default=DEFAULT_MAX_ITER, metavar="N",
-                   help=f"SLSQP iterations per answer, a hard limit (default {DEFAULT_MAX_ITER})")
+    p.add_argument("--max-iter", type=max_iter_type, default=None, metavar="N",
+                   help="SLSQP iterations per answer, a hard limit (default: PD 200, ADRC 600)")
     p.add_argument("--free", default="", metavar="NAME[,NAME]",
                    help="also tune these gains (ADRC's b0 is fixed at Table II's value unless freed)")
     p.add_argument("--bounds", default=None, metavar="NAME=LO:HI,...",
@@ -263,7 +266,7 @@ def run(args, prep, log) -> dict:
             log(f"[{label} {ctrl}] tuning {', '.join(space.free)} over {len(members)} plant(s), margins "
                 f"{margins.as_dict()}: {runs} global runs of {ev} simulations")
             res = tune(label, space, cfg, members, margins, runs=runs, seed=args.seed, max_evals=ev,
-                       max_iter=args.max_iter, objective=args.robust_objective if label == "robust" else "single",
+                       max_iter=args.max_iter or DEFAULT_MAX_ITER[ctrl], objective=args.robust_objective if label == "robust" else "single",
                        compiled=not args.no_compile, executor=ex, ks_rho=args.ks_rho, log=log)
             searches[f"{ctrl}/{label}"] = {
                 "free": list(space.free), "bounds": space.as_dict(), "design_margins": margins.as_dict(),
