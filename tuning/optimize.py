@@ -50,7 +50,7 @@ from .tuner import tune
 
 PROG = "optimize"
 SETS = ("tuned", "tuned_b0", "robust")
-DEFAULT_RUNS = 4
+DEFAULT_RUNS = 3
 DEFAULT_MAX_ITER = {"pd": 200, "adrc": 600}
 """SLSQP iterations per answer, per controller: ADRC's 7-8 log-gains are badly scaled against each other
 and SLSQP's quasi-Newton model needs several hundred iterations there (200 left every ADRC answer at
@@ -60,6 +60,8 @@ DEFAULT_EVALS = {"pd": 600, "adrc": 4000}
 ROBUST_EVALS_FACTOR = 0.5
 """The robust sets' global phase (nominal plant with the set's margins) gets this share of the budget."""
 ROBUST_RUNS = 2
+ROBUST_MAX_ITER = 150
+"""SLSQP iterations per scenario-exchange round of a robust set (each round re-solves from the last)."""
 ROBUST_SAMPLES = 64
 """Seeded uniform samples of the uncertainty set added to its corners in the robust check set."""
 TUNING_SUBSTEPS = 8
@@ -266,7 +268,8 @@ def run(args, prep, log) -> dict:
             log(f"[{label} {ctrl}] tuning {', '.join(space.free)} over {len(members)} plant(s), margins "
                 f"{margins.as_dict()}: {runs} global runs of {ev} simulations")
             res = tune(label, space, cfg, members, margins, runs=runs, seed=args.seed, max_evals=ev,
-                       max_iter=args.max_iter or DEFAULT_MAX_ITER[ctrl], objective=args.robust_objective if label == "robust" else "single",
+                       max_iter=args.max_iter or (ROBUST_MAX_ITER if label == "robust" else DEFAULT_MAX_ITER[ctrl]),
+                       objective=args.robust_objective if label == "robust" else "single",
                        compiled=not args.no_compile, executor=ex, ks_rho=args.ks_rho, log=log)
             searches[f"{ctrl}/{label}"] = {
                 "free": list(space.free), "bounds": space.as_dict(), "design_margins": margins.as_dict(),
