@@ -1,0 +1,237 @@
+"""``python -m tuning.limit``: the best MAE any controller can reach on the plant (optimal control).
+
+For each design profile (``paper``: the validity domain only; ``practical``: 5 % pressure and 5 mm
+stroke margins; or the margins given by options) the open-loop optimal control problem of
+``tuning.ocp`` is solved over the held currents, warm-started from the tuned PD trajectory
+(``tuned_gains.json``, label ``tuned``; PD Kp = 47.7, Kd = 14.7 if missing), and its optimal current
+is re-simulated with CVODES at rtol 1e-10 on the exact plant. The reported limit is the re-simulated
+MAE; it counts (status ``verified``) only if that run stays inside the domain and the margins and
+agrees with the NLP's MAE to 0.5 %. Writes ``limit.json`` and ``figures/limit.png`` to ``--out``.
+
+Exit status: 0 done (whatever the verification says: the JSON says it); 2 bad input (one line,
+nothing written); 1 internal failure; 130 interrupted.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import time
+from dataclasses import asdict, replace
+
+import casadi
+import numpy as np
+
+from ehss_sym.cli import _positive_float, _positive_int, debug_enabled
+from ehss_sym.errors import InputError
+from ehss_sym.gains import make_gains
+from ehss_sym.io import OneLineArgumentParser, json_text, run_guarded, write_atomic
+from ehss_sym.margins import PROFILES, DesignMargins
+from ehss_sym.scenario import PRESETS, Scenario, load_scenario
+from ehss_sym.simulation import simulate
+
+from .limits import stroke_bound_samples
+from .ocp import OCPResult, OCPSettings, simulate_open_loop, solve_limit
+
+PROG = "limit"
+AGREEMENT_RTOL = 5e-3
+"""The NLP's MAE and the CVODES re-simulation must agree to 0.5 % for the limit to count."""
+FALLBACK_PD = {"Kp": 47.7, "Kd": 14.7}
+"""Warm-start PD gains when ``tuned_gains.json`` has no tuned PD set."""
+DEFAULT_CURRENT_CAP = 100.0
+"""|i| bound [A] of the NLP where the profile has no current limit: without it IPOPT wanders to
+hundreds of A and fails; the tuned PD peaks at 73 A. The JSON says whether it is active."""
+DEFAULT_MAX_ITER = 400
+
+
+def build_parser() -> OneLineArgumentParser:
+    p = OneLineArgumentParser(prog=PROG, usage="python -m tuning.limit [options]", allow_abbrev=False,
+                              description="The best MAE any controller can reach on the plant: open-loop optimal "
+                                          "control of the held current, verified by CVODES; writes limit.json.",
+                              epilog="exit status: 0 done; 2 bad input (one line, nothing written); 1 internal "
+                                     "failure; 130 interrupted.")
+    p.add_argument("--scenario", default="paper", metavar="NAME|FILE.toml",
+                   help=f"a preset ({', '.join(sorted(PRESETS))}) or a TOML file (default: paper)")
+    p.add_argument("--profile", choices=tuple(PROFILES) + ("both",), default="both",
+                   help="design margins (default: both profiles); --*-margin/--current-limit override")
+    p.add_argument("--pressure-margin", type=float, default=None, metavar="FRACTION")
+    p.add_argument("--stroke-margin", type=float, default=None, metavar="MM")
+    p.add_argument("--current-limit", type=_positive_float("number of A"), default=None, metavar="A")
+    p.add_argument("--horizon", type=_positive_float("number of seconds"), default=None, metavar="SECONDS",
+                   help="horizon [s], a whole number of samples (default: the scenario's)")
+    p.add_argument("--max-iter", type=_positive_int, default=DEFAULT_MAX_ITER, metavar="N",
+                   help=f"IPOPT iterations (default {DEFAULT_MAX_ITER})")
+    p.add_argument("--tuned", default=None, metavar="FILE",
+                   help="tuned_gains.json for the warm start and the ratios (default: OUT/tuned_gains.json)")
+    p.add_argument("--no-figure", action="store_true", help="do not draw figures/limit.png")
+    p.add_argument("--out", default="results", metavar="DIR", help="output directory (default: results/)")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    return p
+
+
+def resolve_profiles(args) -> dict[str, DesignMargins]:
+    names = tuple(PROFILES) if args.profile == "both" else (args.profile,)
+    out = {}
+    for name in names:
+        m = PROFILES[name]
+        over = {}
+        if args.pressure_margin is not None:
+            over["pressure"] = args.pressure_margin
+        if args.stroke_margin is not None:
+            over["stroke_mm"] = args.stroke_margin
+        if args.current_limit is not None:
+            over["current_limit"] = args.current_limit
+        out[name if not over else f"{name}+custom"] = replace(m, **over) if over else m
+    return out
+
+
+def read_tuned(path: str | None) -> dict | None:
+    if path is None or not os.path.isfile(path):
+        return None
+    try:
+        with open(path, encoding="utf-8") as fh:
+            return json.load(fh)
+    except (OSError, ValueError) as exc:
+        raise InputError(f"tuned gains file {path!r} cannot be read: {exc}") from None
+
+
+def gain_set_entries(tuned: dict | None) -> list[dict]:
+    """(controller, label, gains, mae_mm) of every gain set in a ``tuned_gains.json``."""
+    if not tuned:
+        return []
+    return [{"controller": s["controller"], "label": s["label"], "gains": s["gains"], "mae_mm": s.get("mae_mm"),
+             "status": s.get("status"), "horizon_s": tuned.get("settings", {}).get("horizon_s")}
+            for s in tuned.get("gain_sets", [])]
+
+
+def warm_start_gains(tuned: dict | None) -> dict:
+    for s in gain_set_entries(tuned):
+        if s["controller"] == "pd" and s["label"] == "tuned":
+            return dict(s["gains"])
+    return dict(FALLBACK_PD)
+
+
+def nlp_margins(m: DesignMargins) -> tuple[DesignMargins, bool]:
+    """The margins the NLP uses: the profile's, with ``DEFAULT_CURRENT_CAP`` where it has no limit."""
+    if m.current_limit is None:
+        return replace(m, current_limit=DEFAULT_CURRENT_CAP), True
+    return m, False
+
+
+def solve_profile(sc: Scenario, margins: DesignMargins, pd_gains: dict, settings: OCPSettings, log) -> tuple[dict,
+                                                                                                           OCPResult,
+                                                                                                           object]:
+    m_nlp, capped = nlp_margins(margins)
+    warm = simulate(sc, "pd", pd_gains, integrator="rk", substeps=settings.substeps)
+    if warm.domain.stop_index is not None:
+        log(f"  warm start PD stops at {warm.domain.stop_time_s} s ({warm.status}); the rest is held")
+    WX = np.column_stack([warm.y, warm.v, warm.P1, warm.P2])
+    cur = np.zeros(sc.n_samples)
+    cur[: len(warm.current)] = np.clip(warm.current, -m_nlp.current_limit, m_nlp.current_limit)
+    res = solve_limit(sc, m_nlp, cur, WX, settings)
+    log(f"  IPOPT {res.status} after {res.iterations} iterations, {res.wall_s:.1f} s; NLP MAE {res.mae_mm:.4f} mm")
+    check = simulate_open_loop(sc, res.current, margins)
+    agree = None if check.mae_mm is None else abs(check.mae_mm - res.mae_mm) / res.mae_mm
+    reasons = []
+    if not check.margins_hold:
+        reasons.append(f"re-simulation {check.domain.status}, margin violations {check.margin_violation}")
+    if agree is None or agree > AGREEMENT_RTOL:
+        reasons.append(f"NLP and CVODES MAE differ by {agree if agree is None else f'{agree:.3%}'}")
+    status = "verified" if not reasons else "not_verified"
+    log(f"  CVODES re-simulation: MAE {check.mae_mm} mm, {check.domain.status}, rel. diff {agree}; {status}")
+    n_active = {k: len(v) for k, v in res.active.items()}
+    entry = {
+        "mae_mm": res.mae_mm,
+        "verified_mae_mm": check.mae_mm,
+        "status": status,
+        "reason": "; ".join(reasons) or f"domain and margins hold; agreement {agree:.2e} <= {AGREEMENT_RTOL}",
+        "relative_difference": agree,
+        "verification": {"integrator": "cvodes", "rtol": 1e-10, "atol": 1e-10, "domain_status": check.domain.status,
+                         "margin_violation": check.margin_violation},
+        "solver": {"name": "ipopt", "status": res.status, "success": res.success, "iterations": res.iterations,
+                   "wall_time_s": round(res.wall_s, 2), "hessian": settings.hessian},
+        "margins": margins.as_dict(),
+        "nlp_current_cap_a": DEFAULT_CURRENT_CAP if capped else None,
+        "current_cap_active_samples": n_active["current"],
+        "active_samples": n_active,
+        "horizon_s": sc.horizon,
+        "fs": sc.fs,
+        "max_abs_current_a": float(np.max(np.abs(res.current))),
+        "warm_start": {"controller": "pd", "gains": pd_gains, "mae_mm": warm.metrics.mae_mm, "status": warm.status},
+        "current": [float(x) for x in res.current],
+    }
+    return entry, res, check
+
+
+def main(argv: list[str] | None = None) -> int:
+    args, status = build_parser().parse_or_status(argv)
+    if args is None:
+        return status
+
+    def log(msg: str) -> None:
+        if not args.quiet:
+            print(msg, flush=True)
+
+    def body() -> None:
+        if not os.path.isdir(args.out):
+            raise InputError(f"--out {args.out!r} is not an existing directory")
+        if not os.access(args.out, os.W_OK | os.X_OK):
+            raise InputError(f"--out {args.out!r} is not writable")
+        sc = load_scenario(args.scenario)
+        if args.horizon is not None:
+            sc = sc.with_horizon(args.horizon)
+        profiles = resolve_profiles(args)
+        for m in profiles.values():
+            if sc.has_chambers:
+                m.stroke_limit(sc.params)
+        tuned = read_tuned(args.tuned or os.path.join(args.out, "tuned_gains.json"))
+        pd_gains = warm_start_gains(tuned)
+        make_gains("pd", pd_gains)
+        settings = OCPSettings(max_iter=args.max_iter)
+        t0 = time.perf_counter()
+        out_profiles, results = {}, {}
+        for name, m in profiles.items():
+            log(f"profile '{name}' ({m.as_dict()}), scenario '{sc.name}', horizon {sc.horizon:g} s")
+            entry, res, check = solve_profile(sc, m, pd_gains, settings, log)
+            out_profiles[name] = entry
+            results[name] = (res, check, m)
+        sets = gain_set_entries(tuned)
+        same = tuned is not None and tuned.get("settings", {}).get("horizon_s") == sc.horizon and \
+            tuned.get("settings", {}).get("scenario") == sc.name
+        for s in sets:
+            s["ratio_to_limit"] = {name: (s["mae_mm"] / e["verified_mae_mm"]
+                                          if same and s["mae_mm"] is not None and e["verified_mae_mm"] else None)
+                                   for name, e in out_profiles.items()}
+        report = {
+            "scenario": sc.name,
+            "horizon_s": sc.horizon,
+            "fs": sc.fs,
+            "command": "python -m tuning.limit" + ("" if argv is None else " " + " ".join(argv)),
+            "stroke_bound_mm": 1e3 * stroke_bound_samples(sc) if sc.has_chambers else None,
+            "settings": asdict(settings) | {"agreement_rtol": AGREEMENT_RTOL},
+            "method": "Radau IIA direct collocation (3 points per 1 ms sample) of the plant with the valve switch "
+                      "smoothed (tanh, width switch_a A) and the root smoothed (d = sqrt_smoothing_pa Pa); slack form "
+                      "of the exact MAE; IPOPT with the exact Hessian; the optimal held current re-simulated with "
+                      "CVODES (rtol 1e-10) on the exact plant, which removes both smoothings from the reported limit",
+            "profiles": out_profiles,
+            "gain_sets": sets,
+            "gain_sets_comparable": same,
+            "versions": {"python": platform.python_version(), "casadi": casadi.__version__, "numpy": np.__version__},
+            "wall_time_s": round(time.perf_counter() - t0, 1),
+        }
+        data = json_text(report)
+        if not args.no_figure:
+            from .figures_limit import limit_figure
+
+            fig_dir = os.path.join(args.out, "figures")
+            os.makedirs(fig_dir, exist_ok=True)
+            limit_figure(sc, results, tuned, os.path.join(fig_dir, "limit.png"))
+        write_atomic(os.path.join(args.out, "limit.json"), data)
+        log(f"wrote {os.path.join(args.out, 'limit.json')} in {report['wall_time_s']} s")
+
+    return run_guarded(PROG, body, debug_enabled())
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
