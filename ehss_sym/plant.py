@@ -17,14 +17,16 @@ from .scenario import Scenario
 
 STATE_NAMES: tuple[str, ...] = ("y", "v", "P1", "P2")
 SIGNAL_PARAM_NAMES: tuple[str, ...] = ("yd_amp", "yd_freq", "fb_amp", "fb_freq")
-P_NAMES: tuple[str, ...] = PLANT_PARAM_NAMES + ("reduced_b0",) + SIGNAL_PARAM_NAMES
+LOAD_PARAM_NAMES: tuple[str, ...] = ("load_accel", "load_time")
+"""Load step (not in the paper): a constant force F applied from t_load on, as the acceleration F/m."""
+P_NAMES: tuple[str, ...] = PLANT_PARAM_NAMES + ("reduced_b0",) + SIGNAL_PARAM_NAMES + LOAD_PARAM_NAMES
 """Order of the symbolic parameter vector p."""
 
 
 def parameter_vector(scenario: Scenario) -> list[float]:
     """Numeric p for ``scenario``, ordered as ``P_NAMES``."""
     return ([float(getattr(scenario.params, n)) for n in PLANT_PARAM_NAMES] + [float(scenario.reduced_b0)]
-            + scenario.signal_vector())
+            + scenario.signal_vector() + [scenario.load_force / scenario.params.m, float(scenario.load_time)])
 
 
 def unpack(p) -> dict:
@@ -40,9 +42,12 @@ def reference(t, p):
 
 
 def disturbance(t, p):
-    """R5: f_b(t) = a sin(2 pi f t), an acceleration [m/s^2] added to v' (Eq. 18)."""
+    """R5: f_b(t) = a sin(2 pi f t), an acceleration [m/s^2] added to v' (Eq. 18).
+
+    Plus the optional load step (not in the paper; zero by default): F/m for t >= t_load.
+    """
     q = unpack(p)
-    return q["fb_amp"] * ca.sin(2 * ca.pi * q["fb_freq"] * t)
+    return q["fb_amp"] * ca.sin(2 * ca.pi * q["fb_freq"] * t) + ca.if_else(t >= q["load_time"], q["load_accel"], 0)
 
 
 def valve_radicands(i, P1, P2, Ps, Pr):

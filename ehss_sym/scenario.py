@@ -55,6 +55,11 @@ class Scenario:
     """Initial head-side pressure [Pa]; None: P2_0*A2/A1, force balance (R7)."""
     P2_0: float | None = None
     """Initial rod-side pressure [Pa]; None: (Ps + Pr)/2 (R7)."""
+    load_force: float = 0.0
+    """Load step [N] (not in the paper): a constant force on the load from ``load_time`` on, added to v'
+    as the acceleration load_force/m like R5's f_b (0: no load step)."""
+    load_time: float = 0.0
+    """Time [s] at which the load step is applied."""
 
     def __post_init__(self) -> None:
         if self.plant not in PLANTS:

@@ -1,0 +1,59 @@
+"""The grid of hypotheses about the paper's numbers (``tuning.hypotheses``)."""
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from ehss_sym.simulation import simulate
+from tuning import hypotheses as H
+
+
+def test_every_hypothesis_is_labelled_and_builds():
+    names = [h.name for h in H.HYPOTHESES]
+    assert len(names) == len(set(names)) and "paper" in names
+    assert len(H.HYPOTHESES) <= 40  # a grid of a few dozen runs at most
+    for h in H.HYPOTHESES:
+        sc = H.scenario_of(h, 0.01)
+        assert sc.name == h.name and h.what and h.why
+    sc = H.scenario_of(next(h for h in H.HYPOTHESES if h.name == "beta-x100"))
+    assert sc.params.beta == pytest.approx(2e9)
+
+
+def test_pd_gains_per_mm_equal_a_valve_1000x_more_sensitive():
+    """PD is linear in its gains: gains x 1000 on the plant == the paper's gains with kc x 1000 (independent
+    of the hypothesis code: two different scenario routes to one physical loop)."""
+    a = H.run_hypothesis(next(h for h in H.HYPOTHESES if h.name == "pd-gains-per-mm+long-stroke"), 0.3)
+    from ehss_sym.scenario import preset, with_overrides
+    sc = with_overrides(preset("long-stroke"), {"kc": preset("paper").params.kc * 1e3}).with_horizon(0.3)
+    r = simulate(sc, "pd", {"Kp": 2.0, "Kd": 0.06}, rtol=1e-10, atol=1e-10)
+    assert a["runs"]["pd"]["mae_mm"] == pytest.approx(r.metrics.mae_mm, rel=1e-6)
+
+
+def test_distance_is_zero_on_the_paper_figures_and_charges_missing_ones():
+    assert H._log_dist(12.58, 12.58) == 0.0
+    assert H._log_dist(125.8, 12.58) == pytest.approx(1.0)
+    assert H._log_dist(None, 1.0) == H.MISSING_LOG10
+    assert H._log_dist(0.0, 1.0) == pytest.approx(-math.log10(H.LAG_FLOOR_MS))
+
+
+def _row(name, physical, reproduced):
+    return {"name": name, "physical": physical, "reproduced": dict(zip(H.PAPER_FIGURES, reproduced))}
+
+
+def test_verdict_follows_the_rows():
+    assert H.verdict([_row("a", True, [True] * 4)])[0] == "explained"
+    assert H.verdict([_row("a", False, [True] * 4), _row("b", True, [True, True, False, False])])[0] == \
+        "partly explained"
+    v, why = H.verdict([_row("a", False, [True, False, False, False])])
+    assert v == "unexplained" and "not physical" in why
+    assert H.verdict([_row("a", True, [False] * 4)])[0] == "unexplained"
+
+
+def test_paper_row_reports_the_stop_as_missing_figures():
+    r = H.run_hypothesis(H.HYPOTHESES[0], 0.3)
+    assert r["runs"]["adrc"]["status"] == "invalid"
+    assert r["figures"]["adrc_mae_mm"] is None and r["figures"]["adrc_lag_ms"] is None
+    assert r["label"].startswith("reference row")
+    other = H.run_hypothesis(next(h for h in H.HYPOTHESES if h.name == "reduced"), 0.3)
+    assert "NOT the paper's model" in other["label"]
