@@ -26,7 +26,7 @@ from ehss_sym.linearize import loop_spectral_radius
 from ehss_sym.scenario import preset
 from ehss_sym.simulation import simulate
 
-from . import figures, optimize
+from . import figures, optimize, report_extra
 from .bandwidth import adrc_from_bandwidths, bandwidths_of
 from .limits import stroke_bound_closed_form, stroke_bound_samples
 from .table2 import b0_scan, plant_input_gains, table2_runs
@@ -283,6 +283,8 @@ def render_report(v: dict) -> str:
             L += ["", f"Ziegler-Nichols: Ku = {z['Ku']:.5g}, Tu = {1e3 * z['Tu_s']:.5g} ms, PD Kp = "
                       f"{z['zn_gains']['Kp']:.4g}, Kd = {z['zn_gains']['Kd']:.4g}."]
         L += ["", f"Figure: `figures/{name}_fig5_tracking.png`.", ""]
+    if "limit" in v:  # issue 9: the plant's limit, the hypotheses, the extra claims
+        L += report_extra.render(v)
     L += ["## Figures", ""] + [f"- `figures/{f}`" for f in v["figures"]] + [""]
     L += [f"Versions: {', '.join(f'{k} {x}' for k, x in v['versions'].items())}. Wall time {v['wall_time_s']} s.", ""]
     return "\n".join(L)
@@ -351,6 +353,12 @@ def run(args, log) -> dict:
         "figures": figs,
         "versions": {"python": platform.python_version(), "casadi": casadi.__version__, "numpy": np.__version__},
     }
+    # issue 9: the plant's limit (limit.json), what reproduces the paper, the extra claims (claims_extra.json)
+    log("hypotheses about the paper's numbers")
+    v["limit"] = report_extra.limit_section(args.out, numbers, horizon)
+    v["hypotheses"] = report_extra.hypotheses_section(horizon, lambda m: None)
+    v["claims_extra"] = report_extra.claims_extra_section(args.out)
+    v["claims"] += report_extra.extra_claim_rows(v["claims_extra"], v["hypotheses"])
     v["wall_time_s"] = round(time.perf_counter() - t0, 1)
     return v
 
