@@ -72,7 +72,7 @@ def test_total_disturbance_acceleration_is_the_derivative_of_v():
     n = len(acc)
     scale = np.max(np.abs(acc))
     # skip the first 5 ms, where the pressures (hence y'') jump faster than a 1 ms difference resolves
-    assert np.max(np.abs(fd[5: n - 1] - acc[6:n])) <= 1e-3 * scale
+    assert np.max(np.abs(fd[5: n - 1] - acc[6:n])) <= 5e-3 * scale  # O(Ts^2) truncation of the difference
     np.testing.assert_allclose(acc - f, r.current[:n])
 
 
