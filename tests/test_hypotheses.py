@@ -57,3 +57,32 @@ def test_paper_row_reports_the_stop_as_missing_figures():
     assert r["label"].startswith("reference row")
     other = H.run_hypothesis(next(h for h in H.HYPOTHESES if h.name == "reduced"), 0.3)
     assert "NOT the paper's model" in other["label"]
+
+
+def test_report_sections_render_without_limit_and_claims_files(tmp_path):
+    """Missing limit.json / claims_extra.json: the sections say which command to run, claims 'not checked'."""
+    from tuning import report_extra as R
+
+    hyp = {"rows": [dict(H.run_hypothesis(H.HYPOTHESES[0], 0.05), rank=1)], "verdict": "unexplained",
+           "reason": "r", "distance": "d"}
+    v = {"limit": R.limit_section(str(tmp_path), {}, 5.0), "hypotheses": hyp,
+         "claims_extra": R.claims_extra_section(str(tmp_path))}
+    text = "\n".join(R.render(v))
+    assert "## The limit of the plant" in text and "python -m tuning.limit" in text
+    assert "## What reproduces the paper" in text and "python -m tuning.claims_extra" in text
+    rows = R.extra_claim_rows(v["claims_extra"], hyp)
+    assert [r["verdict"] for r in rows[:3]] == ["not checked"] * 3 and rows[3]["verdict"] == "unexplained"
+
+
+def test_limit_ratios_use_the_verified_limit(tmp_path):
+    from tuning import report_extra as R
+
+    lim = {"scenario": "paper", "horizon_s": 5.0, "profiles": {"paper": {"verified_mae_mm": 50.0, "mae_mm": 50.1,
+           "status": "verified", "solver": {}, "margins": {}}}}
+    (tmp_path / "limit.json").write_text(__import__("json").dumps(lim))
+    sets = {"PD tuned": {"sampled": {"mae_mm": 112.0, "stop_time_s": None}},
+            "Table II": {"sampled": {"mae_mm": 154.0, "stop_time_s": 0.164}}}
+    out = R.limit_section(str(tmp_path), sets, 5.0)
+    assert out["ratios"]["PD tuned"]["paper"] == pytest.approx(2.24)
+    assert out["ratios"]["Table II"]["paper"] is None  # a stopped run has no MAE over the horizon
+    assert R.limit_section(str(tmp_path), sets, 1.0)["ratios"]["PD tuned"]["paper"] is None
