@@ -59,7 +59,7 @@ def test_collocation_residual_vanishes_on_the_exact_double_integrator():
     sc = Scenario(name="r", plant="reduced", fb_amplitude=0.0)
     p = parameter_vector(sc)
     Ts, i = 1e-3, 3.0
-    G = collocation_residual(ocp_plant_ode("reduced"), Ts, 3)
+    G = collocation_residual(ocp_plant_ode("reduced"), Ts, 3, 1)
     tau, _ = radau_coefficients(3)
 
     def x(s):

@@ -42,7 +42,8 @@ FALLBACK_PD = {"Kp": 47.7, "Kd": 14.7}
 DEFAULT_CURRENT_CAP = 100.0
 """|i| bound [A] of the NLP where the profile has no current limit: without it IPOPT wanders to
 hundreds of A and fails; the tuned PD peaks at 73 A. The JSON says whether it is active."""
-DEFAULT_MAX_ITER = 400
+DEFAULT_MAX_ITER = 300
+DEFAULT_ROUNDS = 2
 
 
 def build_parser() -> OneLineArgumentParser:
@@ -62,6 +63,9 @@ def build_parser() -> OneLineArgumentParser:
                    help="horizon [s], a whole number of samples (default: the scenario's)")
     p.add_argument("--max-iter", type=_positive_int, default=DEFAULT_MAX_ITER, metavar="N",
                    help=f"IPOPT iterations (default {DEFAULT_MAX_ITER})")
+    p.add_argument("--rounds", type=_positive_int, default=DEFAULT_ROUNDS, metavar="N",
+                   help=f"IPOPT runs, each continuing the last from its multipliers while not converged "
+                        f"(default {DEFAULT_ROUNDS})")
     p.add_argument("--tuned", default=None, metavar="FILE",
                    help="tuned_gains.json for the warm start and the ratios (default: OUT/tuned_gains.json)")
     p.add_argument("--no-figure", action="store_true", help="do not draw figures/limit.png")
@@ -119,9 +123,10 @@ def nlp_margins(m: DesignMargins) -> tuple[DesignMargins, bool]:
     return m, False
 
 
-def solve_profile(sc: Scenario, margins: DesignMargins, pd_gains: dict, settings: OCPSettings, log) -> tuple[dict,
-                                                                                                           OCPResult,
-                                                                                                           object]:
+def solve_profile(sc: Scenario, margins: DesignMargins, pd_gains: dict, settings: OCPSettings, log,
+                  rounds: int = 1) -> tuple[dict, OCPResult, object]:
+    """Solve, then (up to ``rounds`` - 1 times, while IPOPT has not converged) continue from the last
+    point with its multipliers; keep the lower NLP MAE. Re-simulate with CVODES and judge it."""
     m_nlp, capped = nlp_margins(margins)
     warm = simulate(sc, "pd", pd_gains, integrator="rk", substeps=settings.substeps)
     if warm.domain.stop_index is not None:
@@ -131,6 +136,23 @@ def solve_profile(sc: Scenario, margins: DesignMargins, pd_gains: dict, settings
     cur[: len(warm.current)] = np.clip(warm.current, -m_nlp.current_limit, m_nlp.current_limit)
     res = solve_limit(sc, m_nlp, cur, WX, settings)
     log(f"  IPOPT {res.status} after {res.iterations} iterations, {res.wall_s:.1f} s; NLP MAE {res.mae_mm:.4f} mm")
+    rounds_log = [{"status": res.status, "iterations": res.iterations, "wall_time_s": round(res.wall_s, 2),
+                   "mae_mm": res.mae_mm}]
+    for _ in range(rounds - 1):
+        if res.success:
+            break
+        nxt = solve_limit(sc, m_nlp, res.current, settings=settings, warm_w=res.w, warm_lam=res.lam)
+        log(f"  next round (warm start with multipliers): IPOPT {nxt.status} after {nxt.iterations} iterations, "
+            f"{nxt.wall_s:.1f} s; NLP MAE {nxt.mae_mm:.4f} mm")
+        rounds_log.append({"status": nxt.status, "iterations": nxt.iterations, "wall_time_s": round(nxt.wall_s, 2),
+                           "mae_mm": nxt.mae_mm})
+        if nxt.mae_mm <= res.mae_mm or nxt.success:
+            nxt.iterations += res.iterations
+            nxt.wall_s += res.wall_s
+            res = nxt
+        else:
+            res.iterations += nxt.iterations
+            res.wall_s += nxt.wall_s
     check = simulate_open_loop(sc, res.current, margins)
     agree = None if check.mae_mm is None else abs(check.mae_mm - res.mae_mm) / res.mae_mm
     reasons = []
@@ -150,7 +172,7 @@ def solve_profile(sc: Scenario, margins: DesignMargins, pd_gains: dict, settings
         "verification": {"integrator": "cvodes", "rtol": 1e-10, "atol": 1e-10, "domain_status": check.domain.status,
                          "margin_violation": check.margin_violation},
         "solver": {"name": "ipopt", "status": res.status, "success": res.success, "iterations": res.iterations,
-                   "wall_time_s": round(res.wall_s, 2), "hessian": settings.hessian},
+                   "wall_time_s": round(res.wall_s, 2), "hessian": settings.hessian, "rounds": rounds_log},
         "margins": margins.as_dict(),
         "nlp_current_cap_a": DEFAULT_CURRENT_CAP if capped else None,
         "current_cap_active_samples": n_active["current"],
@@ -193,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
         out_profiles, results = {}, {}
         for name, m in profiles.items():
             log(f"profile '{name}' ({m.as_dict()}), scenario '{sc.name}', horizon {sc.horizon:g} s")
-            entry, res, check = solve_profile(sc, m, pd_gains, settings, log)
+            entry, res, check = solve_profile(sc, m, pd_gains, settings, log, args.rounds)
             out_profiles[name] = entry
             results[name] = (res, check, m)
         sets = gain_set_entries(tuned)

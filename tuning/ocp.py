@@ -56,7 +56,9 @@ class OCPSettings:
     is unstable where a chamber is nearly empty (beta/V large) and IPOPT fails (restoration failure)
     on the paper scenario; collocation is the default."""
     degree: int = 3
-    """Radau collocation points per sample (``collocation`` only)."""
+    """Radau collocation points per interval (``collocation`` only)."""
+    intervals: int = 1
+    """Collocation intervals per sample, all with the sample's held current (``collocation`` only)."""
     substeps: int = 8
     """RK4 steps per 1 ms sample (``rk`` only, as ``tuning.optimize``)."""
     sqrt_smoothing_pa: float = 1.0
@@ -137,24 +139,35 @@ def radau_coefficients(degree: int) -> tuple[np.ndarray, np.ndarray]:
     return tau, C
 
 
-def collocation_residual(rhs: ca.Function, Ts: float, degree: int) -> ca.Function:
+def collocation_residual(rhs: ca.Function, Ts: float, degree: int, intervals: int = 1) -> ca.Function:
     """Named ``colloc_residual(x0, z, x1, u, t0, p) -> r``: the Radau IIA equations of one sample.
 
-    z holds the states at tau_1..tau_{d-1} (4 x (d-1)), x1 the state at tau_d = 1 (the next sample);
-    r = [sum_r C[r, j] X_r - Ts f(X_j, u, t0 + tau_j Ts)]_{j=1..d} (4 d), zero on the collocation solution.
+    The sample is split into ``intervals`` intervals of Ts/intervals, each with ``degree`` Radau points;
+    z holds the states at every point but the last (4 x (intervals*degree - 1)), x1 the state at the
+    sample's end. r (4 intervals degree) = [sum_r C[r, j] X_r - h f(X_j, u, t_j)], zero on the solution.
     """
     tau, C = radau_coefficients(degree)
-    x0, z, x1 = ca.SX.sym("x0", 4), ca.SX.sym("z", 4, degree - 1), ca.SX.sym("x1", 4)
+    nz = intervals * degree - 1
+    x0, z, x1 = ca.SX.sym("x0", 4), ca.SX.sym("z", 4, nz), ca.SX.sym("x1", 4)
     u, t0, p = ca.SX.sym("u"), ca.SX.sym("t0"), ca.SX.sym("p", rhs.size1_in(3))
-    pts = [x0] + [z[:, j] for j in range(degree - 1)] + [x1]
+    pts = [x0] + [z[:, j] for j in range(nz)] + [x1]
+    h = Ts / intervals
     res = []
-    for j in range(1, degree + 1):
-        xp = sum(C[r, j] * pts[r] for r in range(degree + 1))
-        res.append(xp - Ts * rhs(pts[j], u, t0 + tau[j] * Ts, p))
+    for q in range(intervals):
+        local = pts[q * degree: q * degree + degree + 1]
+        for j in range(1, degree + 1):
+            xp = sum(C[r, j] * local[r] for r in range(degree + 1))
+            res.append(xp - h * rhs(local[j], u, t0 + (q + tau[j]) * h, p))
     f = ca.Function("colloc_residual", [x0, z, x1, u, t0, p], [ca.vertcat(*res)],
                     ["x0", "z", "x1", "u", "t0", "p"], ["r"])
     assert not f.has_free()
     return f
+
+
+def collocation_times(degree: int, intervals: int) -> np.ndarray:
+    """Fractions of the sample at the interior points z (the order of ``collocation_residual``'s z)."""
+    tau, _ = radau_coefficients(degree)
+    return np.array([(q + tau[j]) / intervals for q in range(intervals) for j in range(1, degree + 1)])[:-1]
 
 
 @dataclass
@@ -258,6 +271,8 @@ class OCPResult:
     ``current`` (within 1e-4 of the stroke or of Ps - Pr, 1e-3 of the current bound)."""
     w: np.ndarray | None = None
     """The NLP's primal solution (scaled), for warm starts."""
+    lam: tuple | None = None
+    """(lam_x, lam_g): the multipliers, for a warm start of a next round."""
 
 
 def _bounds(scenario: Scenario, margins: DesignMargins, settings: OCPSettings):
@@ -274,11 +289,13 @@ def _bounds(scenario: Scenario, margins: DesignMargins, settings: OCPSettings):
 
 
 def solve_limit(scenario: Scenario, margins: DesignMargins, warm_current, warm_X=None,
-                settings: OCPSettings = OCPSettings(), warm_w=None, verbose: bool = False) -> OCPResult:
+                settings: OCPSettings = OCPSettings(), warm_w=None, verbose: bool = False,
+                warm_lam: tuple | None = None) -> OCPResult:
     """Solve the limit NLP on ``scenario`` (its horizon and fs) under ``margins``.
 
     ``warm_current`` (N) and ``warm_X`` ((N+1) x 4; default: the RK run of ``warm_current``) are
-    the initial guess; ``warm_w`` a previous scaled solution of the same size (overrides both).
+    the initial guess; ``warm_w`` a previous scaled solution of the same size (overrides both), and
+    ``warm_lam`` its multipliers (IPOPT's warm-start mode, a small initial barrier parameter).
     """
     N, Ts = scenario.n_samples, scenario.Ts
     p = np.array(parameter_vector(scenario))
@@ -286,7 +303,7 @@ def solve_limit(scenario: Scenario, margins: DesignMargins, warm_current, warm_X
     tk = np.arange(N + 1) * Ts
     yd = reference_samples(scenario, tk[1:])
     xs = X_SCALE if scenario.has_chambers else np.array([0.1, 1.0, 1.0, 1.0])
-    nz = settings.degree - 1 if settings.method == "collocation" else 0
+    nz = settings.intervals * settings.degree - 1 if settings.method == "collocation" else 0
 
     Xv = ca.MX.sym("X", 4, N + 1)
     Zv = ca.MX.sym("Z", 4, nz * N)
@@ -296,11 +313,11 @@ def solve_limit(scenario: Scenario, margins: DesignMargins, warm_current, warm_X
     U = I_SCALE * Uv
     P = ca.repmat(ca.DM(p), 1, N)
     if settings.method == "collocation":
-        G = collocation_residual(rhs, Ts, settings.degree).map(N, "serial")
+        G = collocation_residual(rhs, Ts, settings.degree, settings.intervals).map(N, "serial")
         Z = ca.diag(ca.DM(xs)) @ Zv
         # residuals scaled as the states (per unit of Ts)
         r = G(X[:, :N], Z, X[:, 1:], U, ca.DM(tk[:N]).T, P)
-        g_dyn = ca.diag(ca.DM(np.tile(1.0 / xs, settings.degree))) @ r
+        g_dyn = ca.diag(ca.DM(np.tile(1.0 / xs, settings.degree * settings.intervals))) @ r
     else:
         step = make_step(rhs, "rk", Ts, settings.substeps, name="shoot_step")
         Xn = step.map(N, "serial")(X[:, :N], U, ca.DM(tk[:N]).T, P)
@@ -340,9 +357,8 @@ def solve_limit(scenario: Scenario, margins: DesignMargins, warm_current, warm_X
         WU = np.clip(cur, -imax, imax)
         WS = np.abs(yd - WX[1:, 0]) + 1e-4
         if nz:
-            tau, _ = radau_coefficients(settings.degree)
-            WZ = np.hstack([np.column_stack([WX[k] + tau[j] * (WX[k + 1] - WX[k]) for j in range(1, nz + 1)])
-                            for k in range(N)])
+            frac = collocation_times(settings.degree, settings.intervals)
+            WZ = np.hstack([np.column_stack([WX[k] + c * (WX[k + 1] - WX[k]) for c in frac]) for k in range(N)])
         else:
             WZ = np.zeros((4, 0))
         warm_w = np.concatenate([(WX / xs).T.ravel("F"), (WZ / xs[:, None]).ravel("F"), (WU / I_SCALE).ravel("F"),
@@ -352,9 +368,14 @@ def solve_limit(scenario: Scenario, margins: DesignMargins, warm_current, warm_X
                       "bound_frac": 1e-8, "nlp_scaling_method": "gradient-based",
                       "hessian_approximation": settings.hessian},
             "print_time": False}
+    extra = {}
+    if warm_lam is not None:
+        opts["ipopt"].update({"warm_start_init_point": "yes", "mu_init": 1e-6, "warm_start_bound_push": 1e-9,
+                              "warm_start_mult_bound_push": 1e-9})
+        extra = {"lam_x0": warm_lam[0], "lam_g0": warm_lam[1]}
     solver = ca.nlpsol("limit_nlp", "ipopt", nlp, opts)
     t0 = time.perf_counter()
-    sol = solver(x0=warm_w, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+    sol = solver(x0=warm_w, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, **extra)
     wall = time.perf_counter() - t0
     st = solver.stats()
     wsol = np.array(sol["x"]).ravel()
@@ -372,4 +393,5 @@ def solve_limit(scenario: Scenario, margins: DesignMargins, warm_current, warm_X
     if math.isfinite(imax):
         active["current"] = np.nonzero(np.abs(current) >= imax * (1 - 10 * tol_act))[0].tolist()
     return OCPResult(current, Xo, mae, float(sol["f"]), bool(st["success"]), str(st["return_status"]),
-                     int(st["iter_count"]), wall, active, wsol)
+                     int(st["iter_count"]), wall, active, wsol,
+                     (np.array(sol["lam_x"]).ravel(), np.array(sol["lam_g"]).ravel()))
