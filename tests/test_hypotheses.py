@@ -38,13 +38,19 @@ def test_distance_is_zero_on_the_paper_figures_and_charges_missing_ones():
 
 
 def _row(name, physical, reproduced):
-    return {"name": name, "physical": physical, "reproduced": dict(zip(H.PAPER_FIGURES, reproduced))}
+    figs = dict(zip(H.PAPER_FIGURES, (12.6, 2.1, 12.4, 1.1)))
+    runs = {"pd": {"status": "ok" if physical else "left_domain"}, "adrc": {"status": "ok"}}
+    return {"name": name, "physical": physical, "reproduced": dict(zip(H.PAPER_FIGURES, reproduced)),
+            "figures": figs, "runs": runs}
 
 
 def test_verdict_follows_the_rows():
     assert H.verdict([_row("a", True, [True] * 4)])[0] == "explained"
     assert H.verdict([_row("a", False, [True] * 4), _row("b", True, [True, True, False, False])])[0] == \
         "partly explained"
+    # each controller's MAE by a different hypothesis, one of them not physical: partly, and said so
+    v, why = H.verdict([_row("a", False, [True, False, False, False]), _row("b", True, [False, False, True, False])])
+    assert v == "partly explained" and "NOT physical" in why
     v, why = H.verdict([_row("a", False, [True, False, False, False])])
     assert v == "unexplained" and "not physical" in why
     assert H.verdict([_row("a", True, [False] * 4)])[0] == "unexplained"

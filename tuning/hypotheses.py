@@ -150,20 +150,35 @@ def run_grid(hypotheses=HYPOTHESES, horizon: float | None = None, log=print) -> 
 
 
 def verdict(rows: list[dict]) -> tuple[str, str]:
-    """explained: one physical hypothesis reproduces all four figures; partly explained: one reproduces
-    at least one controller's MAE and lag (or two of the four figures) while physical; else unexplained."""
+    """explained: one physical hypothesis reproduces all four figures. partly explained: some hypothesis
+    reproduces one controller's MAE and lag, or each controller's MAE is reproduced by some hypothesis
+    (physical or not: the reason says which). unexplained: otherwise."""
     for r in rows:
         if r["physical"] and all(r["reproduced"].values()):
             return "explained", f"'{r['name']}' reproduces all four figures and stays physical"
-    part = [r for r in rows if r["physical"] and sum(r["reproduced"].values()) >= 2]
-    if part:
-        b = part[0]
-        got = ", ".join(k for k, v in b["reproduced"].items() if v)
-        return "partly explained", f"'{b['name']}' (physical) reproduces {got}; no hypothesis reproduces all four"
-    near = [r for r in rows if sum(r["reproduced"].values()) >= 1]
-    if near:
-        b = near[0]
-        got = ", ".join(k for k, v in b["reproduced"].items() if v)
-        return "unexplained", (f"the closest, '{b['name']}', reproduces only {got}"
-                               f"{'' if b['physical'] else ' and is not physical'}")
-    return "unexplained", "no hypothesis reproduces any of the four figures"
+
+    def phys(r):
+        return "physical" if r["physical"] else "NOT physical: " + "/".join(x["status"] for x in r["runs"].values())
+
+    parts = []
+    for ctrl in ("pd", "adrc"):
+        full = [r for r in rows if r["reproduced"][f"{ctrl}_mae_mm"] and r["reproduced"][f"{ctrl}_lag_ms"]]
+        mae = [r for r in rows if r["reproduced"][f"{ctrl}_mae_mm"]]
+        if full:
+            b = full[0]
+            parts.append((2, f"{ctrl.upper()} MAE and lag by '{b['name']}' ({b['figures'][f'{ctrl}_mae_mm']:.2f} mm, "
+                             f"{b['figures'][f'{ctrl}_lag_ms']:.2f} ms, {phys(b)})"))
+        elif mae:
+            b = mae[0]
+            lag = b["figures"][f"{ctrl}_lag_ms"]
+            parts.append((1, f"{ctrl.upper()} MAE only by '{b['name']}' ({b['figures'][f'{ctrl}_mae_mm']:.2f} mm, lag "
+                             f"{'n/a' if lag is None else f'{lag:.2f} ms'}, {phys(b)})"))
+        else:
+            parts.append((0, f"{ctrl.upper()}: no hypothesis reproduces its MAE"))
+    why = "; ".join(p[1] for p in parts) + "; no single physical hypothesis reproduces all four"
+    scores = [p[0] for p in parts]
+    if max(scores) == 2 or min(scores) >= 1:
+        return "partly explained", why
+    if max(scores) == 1 and not any(r["physical"] for r in rows if any(r["reproduced"].values())):
+        why += " (the closest is not physical)"
+    return "unexplained", why
