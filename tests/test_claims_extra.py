@@ -57,6 +57,10 @@ def test_disturbance_verdict_counts_conditions():
     pd = [base, _r("f_b x 10", inc=2.0), _r("load step", dev=5.0)]
     better = [base, _r("f_b x 10", inc=1.0), _r("load step", dev=4.0)]
     worse = [base, _r("f_b x 10", inc=3.0), _r("load step", stop=3.0, dev=None)]
+    both_stop = [base, _r("f_b x 10", inc=2.001), _r("load step", stop=3.0, dev=None)]
+    pd_stop = [base, _r("f_b x 10", inc=2.0), _r("load step", stop=3.0, dev=None)]
+    v, why = C.disturbance_verdict({"PD tuned": pd_stop, "ADRC tuned": both_stop})
+    assert v == "not checkable" and "both leave the domain" in why and "tie" in why
     assert C.disturbance_verdict({"PD tuned": pd, "ADRC tuned": better})[0] == "reproduced"
     assert C.disturbance_verdict({"PD tuned": pd, "ADRC tuned": worse})[0] == "not reproduced"
     mixed = [base, _r("f_b x 10", inc=1.0), _r("load step", dev=6.0)]

@@ -35,8 +35,10 @@ RTOL = 1e-10
 TUNED_LABELS = ("tuned", "robust", "tuned_b0")
 """Gain-set labels of ``tuned_gains.json`` used here (each when present)."""
 FB_FACTORS = (1.0, 10.0, 100.0, 1000.0)
-LOAD_FRACTIONS = (0.05, 0.2)
+LOAD_FRACTIONS = (0.01, 0.05, 0.2)
 """Load steps as fractions of Ps A1 - Pr A2 (346 N on Table I: 0.05 is 17 N, 2.5 m/s^2 on 7 kg)."""
+TIE_MM = 0.01
+"""Cost differences below 0.01 mm count as ties (excluded from the verdict's count)."""
 LOAD_TIME = 2.5
 INSIDE_AMPLITUDE = 0.6
 ESO_RTOL = 0.10
@@ -50,6 +52,17 @@ def gain_sets(tuned: dict, labels=TUNED_LABELS) -> dict[str, tuple[str, object]]
         if s["label"] in labels:
             out[f"{s['controller'].upper()} {s['label']}"] = (s["controller"], make_gains(s["controller"], s["gains"]))
     return out
+
+
+def read_inside(path: str) -> dict:
+    """The inside scenario's tuned sets: a ``tuned_gains.json``, or a previous ``claims_extra.json``."""
+    d = read_json(path)
+    if "gain_sets" in d:
+        return d
+    try:
+        return {"gain_sets": d["adrc_beats_pd"]["inside_tuned_gains"]}
+    except (KeyError, TypeError):
+        raise InputError(f"{path!r} is neither a tuned_gains.json nor a claims_extra.json") from None
 
 
 def read_json(path: str) -> dict:
@@ -68,9 +81,10 @@ def _summary(r) -> dict:
             "max_abs_error_mm": None if m.max_abs_error_m is None else 1e3 * m.max_abs_error_m}
 
 
-def disturbance_sweep(sets: dict, horizon: float = 5.0, log=print) -> dict:
-    """MAE increase and peak error/deviation of every set under larger f_b and load steps."""
-    base_sc = preset("paper").with_horizon(horizon)
+def disturbance_sweep(sets: dict, horizon: float = 5.0, log=print, base=None) -> dict:
+    """MAE increase and peak error/deviation of every set under larger f_b and load steps (on ``base``,
+    default the paper scenario)."""
+    base_sc = (preset("paper") if base is None else base).with_horizon(horizon)
     par = base_sc.params
     f_max = par.Ps * par.A1 - par.Pr * par.A2
     conditions = [(f"f_b x {k:g}", replace(base_sc, fb_amplitude=base_sc.fb_amplitude * k), None) for k in FB_FACTORS]
@@ -113,7 +127,7 @@ def _score(row) -> float | None:
 def disturbance_verdict(sets: dict) -> tuple[str, str]:
     """ADRC 'rejects disturbances better' if, for each label present for both controllers, its cost is
     lower in every condition other than the nominal one (a stopped run loses)."""
-    wins = losses = 0
+    wins = losses = ties = 0
     lines = []
     for label in TUNED_LABELS:
         pd, ad = sets.get(f"PD {label}"), sets.get(f"ADRC {label}")
@@ -121,14 +135,20 @@ def disturbance_verdict(sets: dict) -> tuple[str, str]:
             continue
         for rp, ra in zip(pd[1:], ad[1:]):
             sp, sa = _score(rp), _score(ra)
+            if (sp is None and sa is None) or (sp is not None and sa is not None and abs(sa - sp) < TIE_MM):
+                ties += 1
+                why = "both leave the domain" if sp is None else "tie"
+                lines.append(f"{label} {rp['condition']}: {why}")
+                continue
             better = (sa is not None) and (sp is None or sa < sp)
             wins += better
             losses += not better
             lines.append(f"{label} {rp['condition']}: ADRC {_fmt(sa)} vs PD {_fmt(sp)} mm")
     if wins + losses == 0:
-        return "not checkable", "no label with both a PD and an ADRC set"
+        return "not checkable", ("no condition separates them" + (f" ({'; '.join(lines)})" if lines else
+                                                                  ": no label with both a PD and an ADRC set"))
     v = "reproduced" if losses == 0 else ("not reproduced" if wins == 0 else "partly reproduced")
-    return v, f"ADRC lower in {wins} of {wins + losses} conditions ({'; '.join(lines)})"
+    return v, f"ADRC lower in {wins} of {wins + losses} separating conditions, {ties} ties ({'; '.join(lines)})"
 
 
 def _fmt(x) -> str:
@@ -221,7 +241,8 @@ def build_parser() -> OneLineArgumentParser:
                                           "tuned gains; writes claims_extra.json.")
     p.add_argument("--tuned", default=None, metavar="FILE", help="tuned_gains.json (default: OUT/tuned_gains.json)")
     p.add_argument("--inside-tuned", default=None, metavar="FILE",
-                   help="tuned_gains.json of the amplitude-0.6 scenario (default: tune it here)")
+                   help="tuned_gains.json of the amplitude-0.6 scenario, or a claims_extra.json that holds its "
+                        "tuned sets (default: tune it here)")
     p.add_argument("--horizon", type=float, default=5.0, metavar="SECONDS", help="default 5")
     p.add_argument("--out", default="results", metavar="DIR", help="output directory (default: results/)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
@@ -244,10 +265,12 @@ def main(argv: list[str] | None = None) -> int:
             raise InputError(f"--horizon must be > 0 s, got {args.horizon!r}")
         t0 = time.perf_counter()
         tuned = read_json(args.tuned or os.path.join(args.out, "tuned_gains.json"))
-        inside = read_json(args.inside_tuned) if args.inside_tuned else tune_inside(log, args.quiet)
+        inside = read_inside(args.inside_tuned) if args.inside_tuned else tune_inside(log, args.quiet)
         sets = gain_sets(tuned)
         log("disturbance rejection")
         dist = disturbance_sweep(sets, args.horizon, log)
+        inside_sc = with_overrides(preset("paper"), {"yd_amplitude": INSIDE_AMPLITUDE}, name="inside")
+        dist["inside"] = disturbance_sweep(gain_sets(inside), args.horizon, log, inside_sc)
         log("ESO tracking")
         adrc = sets.get("ADRC tuned")
         eso = eso_tracking(adrc[1], args.horizon) if adrc else {"verdict": "not checkable",

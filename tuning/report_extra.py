@@ -68,8 +68,11 @@ def extra_claim_rows(extra: dict, hyp: dict) -> list[dict]:
         d, e, b = extra["disturbance"], extra["eso"], extra["adrc_beats_pd"]
         rows += [
             {"claim": "ADRC rejects disturbances better than PD", "paper": "yes (Fig. 6, Sec. IV)",
-             "measured": "tuned sets, f_b x 1-1000 and load steps at 2.5 s", "verdict": d["verdict"],
-             "reason": d["reason"], "evidence": f"Disturbance rejection section; `{cmd}`"},
+             "measured": "tuned sets, f_b x 1-1000 and load steps at 2.5 s; paper scenario"
+                         + ("" if "inside" not in d else f" / inside (0.6 m): {d['inside']['verdict']}"),
+             "verdict": d["verdict"], "reason": d["reason"] + ("" if "inside" not in d else
+                                                               f"; inside: {d['inside']['reason']}"),
+             "evidence": f"Disturbance rejection section; `{cmd}`"},
             {"claim": "Fig. 4: the ESO tracks the plant", "paper": "yes", "measured": e.get("reason", ""),
              "verdict": e["verdict"], "reason": "tuned ADRC on the paper scenario",
              "evidence": f"Disturbance rejection section; `{cmd}`"},
@@ -141,11 +144,15 @@ def render(v: dict) -> list[str]:
           f"{d['max_hydraulic_force_n']:.1f} N.", "",
           "| gain set | condition | status | MAE [mm] | MAE increase [mm] | peak deviation after step [mm] | "
           "peak error after step [mm] |", "|---|---|---|---|---|---|---|"]
-    for name, rows in d["sets"].items():
-        for r in rows:
-            L.append(f"| {name} | {r['condition']} | {r['status']} | {_f(r['mae_mm'])} | {_f(r['mae_increase_mm'])} | "
-                     f"{_f(r.get('peak_deviation_mm'))} | {_f(r.get('peak_error_after_step_mm'))} |")
-    L += ["", f"Verdict (disturbance rejection): **{d['verdict']}** - {d['reason']}.", ""]
+    sweeps = [("paper", d)] + ([("inside (0.6 m, sets tuned there)", d["inside"])] if "inside" in d else [])
+    for sname, sw in sweeps:
+        for name, rows in sw["sets"].items():
+            for r in rows:
+                L.append(f"| {name} ({sname}) | {r['condition']} | {r['status']} | {_f(r['mae_mm'])} | "
+                         f"{_f(r['mae_increase_mm'])} | {_f(r.get('peak_deviation_mm'))} | "
+                         f"{_f(r.get('peak_error_after_step_mm'))} |")
+    L += [""] + [f"Verdict (disturbance rejection, {sname}): **{sw['verdict']}** - {sw['reason']}." for sname, sw in sweeps]
+    L += [""]
     e = c["eso"]
     if "errors" in e:
         L += ["| ESO error | RMS | RMS of the true signal | relative |", "|---|---|---|---|"]
