@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import tempfile
 import time
 from dataclasses import replace
@@ -279,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
         beats = adrc_beats_pd(tuned, inside, args.horizon)
         beats["inside_tuned_gains"] = [{k: s[k] for k in ("controller", "label", "gains", "mae_mm", "status")}
                                        for s in inside.get("gain_sets", [])]
-        report = {"command": "python -m tuning.claims_extra" + ("" if argv is None else " " + " ".join(argv)),
+        report = {"command": "python -m tuning.claims_extra" + " ".join([""] + list(sys.argv[1:] if argv is None else argv)),
                   "horizon_s": args.horizon, "labels_used": sorted(sets), "disturbance": dist, "eso": eso,
                   "adrc_beats_pd": beats, "wall_time_s": round(time.perf_counter() - t0, 1)}
         write_atomic(os.path.join(args.out, "claims_extra.json"), json_text(report))

@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 import platform
 import time
 from dataclasses import asdict, replace
@@ -229,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
             "scenario": sc.name,
             "horizon_s": sc.horizon,
             "fs": sc.fs,
-            "command": "python -m tuning.limit" + ("" if argv is None else " " + " ".join(argv)),
+            "command": "python -m tuning.limit" + " ".join([""] + list(sys.argv[1:] if argv is None else argv)),
             "stroke_bound_mm": 1e3 * stroke_bound_samples(sc) if sc.has_chambers else None,
             "settings": asdict(settings) | {"agreement_rtol": AGREEMENT_RTOL},
             "method": "Radau IIA direct collocation (3 points per 1 ms sample) of the plant with the valve switch "
