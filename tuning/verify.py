@@ -215,7 +215,7 @@ def render_report(v: dict) -> str:
           "## Claims", "", "| claim | paper | measured (paper scenario) | verdict | reason | evidence |",
           "|---|---|---|---|---|---|"]
     L += [f"| {c['claim']} | {c['paper']} | {c['measured']} | **{c['verdict']}** | {c['reason']} | {c['evidence']} |"
-          for c in v["claims"]]
+          for c in v["claims"] + v.get("extra_claims", [])]
     L += ["", "## Gain sets on the paper scenario", "",
           "| gain set | spectral radius | sampled: status, MAE [mm], lag [ms] | continuous: status, MAE [mm], lag [ms] |",
           "|---|---|---|---|"]
@@ -358,7 +358,7 @@ def run(args, log) -> dict:
     v["limit"] = report_extra.limit_section(args.out, numbers, horizon)
     v["hypotheses"] = report_extra.hypotheses_section(horizon, lambda m: None)
     v["claims_extra"] = report_extra.claims_extra_section(args.out)
-    v["claims"] += report_extra.extra_claim_rows(v["claims_extra"], v["hypotheses"])
+    v["extra_claims"] = report_extra.extra_claim_rows(v["claims_extra"], v["hypotheses"])
     v["wall_time_s"] = round(time.perf_counter() - t0, 1)
     return v
 
