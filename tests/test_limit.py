@@ -13,7 +13,7 @@ from ehss_sym.plant import parameter_vector, plant_ode
 from ehss_sym.scenario import Scenario, preset
 from ehss_sym.simulation import simulate
 from tuning import limit
-from tuning.ocp import (OCPSettings, collocation_residual, margin_violations, ocp_plant_ode, radau_coefficients,
+from tuning.ocp import (OCPSettings, collocation_residual, collocation_times, margin_violations, ocp_plant_ode, radau_coefficients,
                         simulate_open_loop, solve_limit)
 
 TUNED_PD = {"Kp": 47.72335405343945, "Kd": 14.721888087817316}
@@ -54,19 +54,19 @@ def test_radau_differentiation_matrix_is_exact_on_cubics():
             assert sum(C[r, j] * vals[r] for r in range(4)) == pytest.approx(dpoly(tau[j]), abs=1e-12)
 
 
-def test_collocation_residual_vanishes_on_the_exact_double_integrator():
+@pytest.mark.parametrize("intervals", [1, 2])
+def test_collocation_residual_vanishes_on_the_exact_double_integrator(intervals):
     """For y'' = b0 i (constant i) the exact solution satisfies the Radau equations (degree 2 in t)."""
     sc = Scenario(name="r", plant="reduced", fb_amplitude=0.0)
     p = parameter_vector(sc)
     Ts, i = 1e-3, 3.0
-    G = collocation_residual(ocp_plant_ode("reduced"), Ts, 3, 1)
-    tau, _ = radau_coefficients(3)
+    G = collocation_residual(ocp_plant_ode("reduced"), Ts, 3, intervals)
 
     def x(s):
         return [0.1 + 0.2 * s * Ts + 0.5 * i * (s * Ts) ** 2, 0.2 + i * s * Ts, 0.0, 0.0]
-    z = np.column_stack([x(tau[1]), x(tau[2])])
+    z = np.column_stack([x(c) for c in collocation_times(3, intervals)])
     r = np.array(G(x(0), z, x(1), i, 0.0, p)).ravel()
-    np.testing.assert_allclose(r, 0.0, atol=1e-15)
+    np.testing.assert_allclose(r, 0.0, atol=1e-13)  # round-off of O(1e-3) terms
 
 
 def lp_best_mae(sc: Scenario, c: float) -> float:
