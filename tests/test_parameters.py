@@ -52,7 +52,8 @@ def test_kq_kc_product_and_table1_kq_used_in_plant_vector():
 def test_parameter_vector_values_by_name():
     """Independent truth: Table I and the paper scenario's signal values typed by hand, looked up by name."""
     expect = dict(m=7.0, A1=1.77e-4, A2=1.57e-4, V0=1.15e-4, beta=2e7, Ct=8e-12, kq=2.87e-4, kc=1.38e-4, Ps=2e6,
-                  Pr=5e4, yd_amp=math.pi / 4, yd_freq=1.0, fb_amp=0.01, fb_freq=5.0, reduced_b0=1.0)  # reduced_b0: Eq. 15 with Table II b0
+                  Pr=5e4, yd_amp=math.pi / 4, yd_freq=1.0, fb_amp=0.01, fb_freq=5.0, reduced_b0=1.0,  # reduced_b0: Eq. 15 with Table II b0
+                  load_accel=0.0, load_time=0.0)  # no load step by default (issue 9)
     p = dict(zip(P_NAMES, parameter_vector(Scenario())))
     assert set(p) == set(expect)
     for name, value in expect.items():
