@@ -1,25 +1,24 @@
 """The plant's limit: open-loop optimal control of the held current (issue 9, section 1).
 
 Minimise the exact MAE of SPEC section 4 over the held currents i_0 .. i_{N-1} (zero-order hold
-at fs, as the sampled loop), by direct multiple shooting:
+at fs, as the sampled loop):
 
 - decision variables: the plant state x_k = (y, v, P1, P2) at every sample k = 0..N (x_0 fixed
-  by R7), the current split i_k = i+_k - i-_k (i+, i- >= 0) and slacks s_k >= |e_k|;
-- shooting: the project's RK4 step (``ehss_sym.integrators.make_step``, ``substeps`` per sample)
-  of the plant with the split valve, ``x_{k+1} = F(x_k, (i+_k, i-_k), t_k)``;
-- objective: (1/N) sum_k s_k [mm] (slack form of the exact MAE) plus a complementarity penalty
-  ``weight * (1/N) sum_k i+_k i-_k`` [mm/A^2];
+  by R7), the currents i_k, slacks s_k >= |e_k| and, for collocation, the states at the Radau points;
+- transcription (``OCPSettings.method``): ``collocation`` (default; Radau IIA, 3 points per sample,
+  L-stable) or ``rk`` (direct multiple shooting with the project's RK4 step,
+  ``ehss_sym.integrators.make_step``). RK4 is unstable where a chamber is nearly empty (beta/V times the
+  valve's slope is large): on the paper scenario IPOPT then ends in a restoration failure;
+- objective: (1/N) sum_k s_k [mm] (slack form of the exact MAE);
 - constraints: the validity domain at every sample with the design margins (P1, P2 within the
   margin's pressure bounds, |y| <= stroke limit), |i| <= current limit, each tightened by a small
   numerical guard so that the CVODES re-simulation lands inside the untightened bounds.
 
-The valve (Eq. 11) switches its radicands with the sign of i. With the split the opening branch
-multiplies i+ and the closing branch i-, so each flow is smooth in (i+, i-); the split is exact
-where i+ i- = 0, which the exact penalty enforces (the result reports max i+ i-). Where a
-pressure is pinned at Ps or Pr the root sqrt(r) has an unbounded slope: the NLP uses
-sqrt((r + sqrt(r^2 + d^2))/2) with d = ``sqrt_smoothing_pa``; its effect is measured, and removed,
-by re-simulating the held current i = i+ - i- with CVODES on the exact plant (``verify_current``).
-IPOPT runs with exact derivatives (CasADi AD, exact Hessian).
+The valve (Eq. 11) switches its radicands with the sign of i, and its root has an unbounded slope where
+a pressure is pinned at Ps or Pr. Inside the NLP both are smoothed (``blended_valve_rhs``): the switch by
+sigma(i) = (1 + tanh(i/w))/2 with w = 1 mA, the root by sqrt((r + sqrt(r^2 + d^2))/2) with d = 1 Pa.
+Their effect is measured, and removed, by re-simulating the held current with CVODES on the exact
+plant (``simulate_open_loop``). IPOPT runs with exact derivatives (CasADi AD, exact Hessian).
 """
 from __future__ import annotations
 
