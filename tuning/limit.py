@@ -223,8 +223,11 @@ def main(argv: list[str] | None = None) -> int:
         same = tuned is not None and tuned.get("settings", {}).get("horizon_s") == sc.horizon and \
             tuned.get("settings", {}).get("scenario") == sc.name
         for s in sets:
+            # a run that stopped (invalid, diverged) has no MAE over the horizon: no ratio
+            finished = s["status"] in ("ok", "left_domain")
             s["ratio_to_limit"] = {name: (s["mae_mm"] / e["verified_mae_mm"]
-                                          if same and s["mae_mm"] is not None and e["verified_mae_mm"] else None)
+                                          if same and finished and s["mae_mm"] is not None and e["verified_mae_mm"]
+                                          else None)
                                    for name, e in out_profiles.items()}
         report = {
             "scenario": sc.name,
