@@ -37,10 +37,11 @@ from ehss_sym.linearize import loop_spectral_radius
 from ehss_sym.scenario import preset
 from ehss_sym.simulation import simulate
 
-from . import figures, optimize
+from . import figures, optimize, report_extra
 from .tables import TABLE_FILES
 from .bandwidth import adrc_from_bandwidths, bandwidths_of
 from .limits import stroke_bound_closed_form, stroke_bound_samples
+from .robustness import OUTPUT_FILES as ROBUSTNESS_FILES
 from .table2 import b0_scan, plant_input_gains, table2_runs
 from .zn import oscillation_growth, ultimate_gain, zn_pd_gains
 
@@ -106,7 +107,7 @@ def gain_set_runs(sc, sets: dict) -> tuple[dict, dict]:
 FIGURES = ("fig4_eso.png", "fig5_tracking.png", "fig6_error.png", "landscape.png") + tuple(
     f"{name}_fig5_tracking.png" for name in EXPLANATORY)
 """The figures of the report (under ``figures/``)."""
-OUTPUTS = ("REPORT.md", "verification.json") + tuple(f"figures/{f}" for f in FIGURES)
+OUTPUTS = ("REPORT.md", "verification.json") + tuple(f"figures/{f}" for f in FIGURES) + ROBUSTNESS_FILES
 """verify's own output set (plus ``tuned_gains.*`` when it tuned)."""
 
 
@@ -158,7 +159,8 @@ def run_tuning(horizon: float, quick: bool, quiet: bool) -> tuple[dict, dict[str
     Its one-line error becomes this command's (InputError, KeyboardInterrupt or RuntimeError), so
     verify prints one line and the right exit status (130 for an interrupt)."""
     with tempfile.TemporaryDirectory(prefix="ehss_verify_tune_") as d:
-        argv = ["--out", d, "--horizon", str(horizon)] + (["--starts", "2", "--max-iter", "20"] if quick else [])
+        argv = ["--out", d, "--horizon", str(horizon)] + (["--runs", "2", "--evals", "150", "--max-iter", "60",
+                                                           "--sets", "tuned"] if quick else [])
         err = io.StringIO()
         with contextlib.redirect_stderr(err):
             code = optimize.main(argv + (["--quiet"] if quiet else []))
@@ -188,6 +190,50 @@ def load_tuned(out: str, horizon: float, quick: bool, quiet: bool, log) -> tuple
             return report, {}
         log(f"{path} has other settings than scenario paper, sampled, rk, T = {horizon:g} s, both: tuning again")
     return run_tuning(horizon, quick, quiet)
+
+
+def run_robustness(tuned_report: dict, quick: bool, quiet: bool) -> tuple[dict, dict[str, bytes]]:
+    """``python -m tuning.robustness`` on the tuning report's gain sets (1000 plants of the ``practical``
+    set; 50 with ``--quick``), into a private directory; its report and its output files."""
+    from . import robustness
+
+    with tempfile.TemporaryDirectory(prefix="ehss_verify_mc_") as d:
+        gains = os.path.join(d, "tuned_gains.json")
+        with open(gains, "w", encoding="utf-8") as fh:
+            json.dump(tuned_report, fh)
+        out = os.path.join(d, "out")
+        os.mkdir(out)
+        argv = ["--gains", gains, "--out", out] + (["--samples", "50"] if quick else []) + (["--quiet"] if quiet else [])
+        err = io.StringIO()
+        with contextlib.redirect_stderr(err):
+            code = robustness.main(argv)
+        if code == 130:
+            raise KeyboardInterrupt
+        if code != 0:
+            raise RuntimeError(f"robustness failed: {err.getvalue().strip()[-300:]}")
+        files = {name: open(os.path.join(out, name), "rb").read() for name in ROBUSTNESS_FILES}
+    return json.loads(files["robustness.json"].decode("utf-8")), files
+
+
+def robustness_lines(rob: dict) -> list[str]:
+    """The report's section on the Monte Carlo check of every tuned gain set."""
+    s = rob["settings"]
+    L = ["## Robustness: the gain sets on an uncertain plant", "",
+         f"`python -m tuning.robustness`: {s['samples']} plants drawn uniformly (seed {s['seed']}) from the "
+         f"uncertainty set '{s['uncertainty_set']}'; a run counts as ok when its status is ok and every margin of "
+         f"the set held. Target for the `robust` sets: fraction ok >= {rob['target_fraction_ok']}.", "",
+         "| controller | gain set | fraction ok | MAE p50 [mm] | MAE p95 [mm] | MAE max [mm] | verdict |",
+         "|---|---|---|---|---|---|---|"]
+    for e in rob["gain_sets"]:
+        if e["label"] == "robust":
+            verdict = "meets the target" if e["fraction_ok"] >= rob["target_fraction_ok"] else "MISSES the target"
+        else:
+            verdict = "not usable on an uncertain plant" if e["fraction_ok"] < 0.9 else "holds on most plants"
+        L.append(f"| {e['controller']} | {e['label']} | {e['fraction_ok']:.3f} | {_fmt(e.get('mae_mm_p50'))} | "
+                 f"{_fmt(e.get('mae_mm_p95'))} | {_fmt(e.get('mae_mm_max'))} | {verdict} |")
+    L += ["", "The nominal `tuned` sets ride the domain's bounds on the exact Table I plant; they are not meant "
+              "to survive a plant off by 10 %, and the table says so. Details: `robustness.md`.", ""]
+    return L
 
 
 def tuned_gains(report: dict, controller: str):
@@ -300,7 +346,7 @@ def render_report(v: dict) -> str:
           "## Claims", "", "| claim | paper | measured (paper scenario) | verdict | reason | evidence |",
           "|---|---|---|---|---|---|"]
     L += [f"| {c['claim']} | {c['paper']} | {c['measured']} | **{c['verdict']}** | {c['reason']} | {c['evidence']} |"
-          for c in v["claims"]]
+          for c in v["claims"] + v.get("extra_claims", [])]
     L += ["", "## Gain sets on the paper scenario", "",
           "| gain set | spectral radius | sampled: status, MAE [mm], lag [ms] | continuous: status, MAE [mm], lag [ms] |",
           "|---|---|---|---|"]
@@ -368,6 +414,10 @@ def render_report(v: dict) -> str:
             L += ["", f"Ziegler-Nichols: Ku = {z['Ku']:.5g}, Tu = {1e3 * z['Tu_s']:.5g} ms, PD Kp = "
                       f"{z['zn_gains']['Kp']:.4g}, Kd = {z['zn_gains']['Kd']:.4g}."]
         L += ["", f"Figure: `figures/{name}_fig5_tracking.png`.", ""]
+    if "limit" in v:  # issue 9: the plant's limit, the hypotheses, the extra claims
+        L += report_extra.render(v)
+    if "robustness" in v:
+        L += robustness_lines(v["robustness"])
     L += ["## Figures", ""] + [f"- `figures/{f}`" for f in v["figures"]] + [""]
     L += [f"Versions: {', '.join(f'{k} {x}' for k, x in v['versions'].items())}. Wall time {v['wall_time_s']} s.", ""]
     return "\n".join(L)
@@ -436,8 +486,22 @@ def run(args, log) -> dict:
         "figures": figs,
         "versions": {"python": platform.python_version(), "casadi": casadi.__version__, "numpy": np.__version__},
     }
+    # issue 9: the plant's limit (limit.json), what reproduces the paper, the extra claims (claims_extra.json)
+    log("hypotheses about the paper's numbers")
+    v["limit"] = report_extra.limit_section(args.out, numbers, horizon)
+    v["hypotheses"] = report_extra.hypotheses_section(horizon, lambda m: None)
+    v["claims_extra"] = report_extra.claims_extra_section(args.out)
+    v["extra_claims"] = report_extra.extra_claim_rows(v["claims_extra"], v["hypotheses"])
+    log("Monte Carlo robustness of the gain sets (tuning.robustness)")
+    rob, rob_files = run_robustness(tuned_report, args.quick, args.quiet)
+    v["robustness"] = {"command": "python -m tuning.robustness", "settings": rob["settings"],
+                       "gain_sets": [{k: e.get(k) for k in ("controller", "label", "samples", "fraction_ok",
+                                                             "mae_mm_p50", "mae_mm_p95", "mae_mm_max")}
+                                     for e in rob["gain_sets"]],
+                       "target_fraction_ok": rob["target_fraction_ok"]}
     v["wall_time_s"] = round(time.perf_counter() - t0, 1)
     files: dict[str, bytes] = dict(tuned_files)
+    files.update(rob_files)
     with fig_tmp:
         for name in figs:
             with open(os.path.join(fig_dir, name), "rb") as fh:
