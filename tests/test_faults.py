@@ -498,6 +498,11 @@ def stub_verify(monkeypatch, fig6=None):
     monkeypatch.setattr(verify, "explanatory", lambda name, h: ({}, {}))
     monkeypatch.setattr(verify, "claims", lambda *a: [])
     monkeypatch.setattr(verify, "plant_input_gains", lambda sc: {})
+    monkeypatch.setattr(verify, "run_robustness", lambda *a: (
+        {"settings": {}, "gain_sets": [], "target_fraction_ok": 0.99},
+        {name: b"new " + name.encode() for name in verify.ROBUSTNESS_FILES}))
+    monkeypatch.setattr(verify.report_extra, "hypotheses_section", lambda *a: {})
+    monkeypatch.setattr(verify.report_extra, "extra_claim_rows", lambda *a: [])
     monkeypatch.setattr(verify, "render_report", lambda v: "new report\n")
     for name in ("fig4_eso", "fig5_tracking"):
         monkeypatch.setattr(verify.figures, name, fake_fig)
