@@ -16,6 +16,7 @@ virtual machine when it has no compiler; when a worker dies, Dask reruns its tas
 from __future__ import annotations
 
 import operator
+import atexit
 import os
 import uuid
 
@@ -45,6 +46,20 @@ class SerialExecutor:
 
 
 _POOLS: dict[int, object] = {}
+
+
+def _shutdown_pools() -> None:
+    """At exit: shut the persistent pools down while the interpreter is whole (otherwise CPython's pool
+    thread prints "Exception ignored in ... weakref_cb" during finalisation)."""
+    for pool in list(_POOLS.values()):
+        try:
+            pool.shutdown(wait=True, cancel_futures=True)
+        except Exception:  # noqa: BLE001 - best effort at exit
+            pass
+    _POOLS.clear()
+
+
+atexit.register(_shutdown_pools)
 
 
 class LocalExecutor:

@@ -125,16 +125,18 @@ class DesignProblem:
         rows = self.active_rows
         J, dJ, c, dc, qmax, ks = [], [], [], [], [], []
         for m, out in zip(which, self._outputs(g, list(which))):
-            k = np.array(out["ks"]).ravel()
-            dk = np.array(out["dks"]).reshape(8, -1) * dg_du
-            b = self._bounds[m]
-            scale = np.where(np.arange(8) >= 6, np.where(np.isfinite(b), b, 1.0), 1.0)
-            J.append(float(np.asarray(out["J"]).ravel()[0]))
-            dJ.append(np.array(out["dJ"]).ravel() * dg_du)
-            c.append(((k - b) / scale)[rows])
-            dc.append((dk / scale[:, None])[rows])
-            qmax.append(np.array(out["qmax"]).ravel())
-            ks.append(k)
+            # a trial point where the loop blows up gives inf/NaN here: Values.finite says so, no warning
+            with np.errstate(over="ignore", invalid="ignore"):
+                k = np.array(out["ks"]).ravel()
+                dk = np.array(out["dks"]).reshape(8, -1) * dg_du
+                b = self._bounds[m]
+                scale = np.where(np.arange(8) >= 6, np.where(np.isfinite(b), b, 1.0), 1.0)
+                J.append(float(np.asarray(out["J"]).ravel()[0]))
+                dJ.append(np.array(out["dJ"]).ravel() * dg_du)
+                c.append(((k - b) / scale)[rows])
+                dc.append((dk / scale[:, None])[rows])
+                qmax.append(np.array(out["qmax"]).ravel())
+                ks.append(k)
         return Values(np.array(J), np.array(dJ), np.array(c), np.array(dc), np.array(qmax), np.array(ks))
 
     def ks_gap(self, values: Values) -> float:
