@@ -107,7 +107,9 @@ def gain_set_runs(sc, sets: dict) -> tuple[dict, dict]:
 FIGURES = ("fig4_eso.png", "fig5_tracking.png", "fig6_error.png", "landscape.png") + tuple(
     f"{name}_fig5_tracking.png" for name in EXPLANATORY)
 """The figures of the report (under ``figures/``)."""
-OUTPUTS = ("REPORT.md", "verification.json") + tuple(f"figures/{f}" for f in FIGURES) + ROBUSTNESS_FILES
+BODE_FIGURE = "figures/loop_bode.png"
+"""Bode and Nyquist plots of the loop broken at the valve, for the tuned gain sets (python-control)."""
+OUTPUTS = ("REPORT.md", "verification.json") + tuple(f"figures/{f}" for f in FIGURES) + ROBUSTNESS_FILES + (BODE_FIGURE,)
 """verify's own output set (plus ``tuned_gains.*`` when it tuned)."""
 
 
@@ -213,6 +215,25 @@ def run_robustness(tuned_report: dict, quick: bool, quiet: bool) -> tuple[dict, 
             raise RuntimeError(f"robustness failed: {err.getvalue().strip()[-300:]}")
         files = {name: open(os.path.join(out, name), "rb").read() for name in ROBUSTNESS_FILES}
     return json.loads(files["robustness.json"].decode("utf-8")), files
+
+
+def bode_png(sc, tuned_report: dict) -> bytes:
+    """``figures/loop_bode.png``: the broken loop of every non-paper gain set (a note if python-control is
+    missing)."""
+    from ehss_sym.io import figure_bytes
+
+    sets = {f"{s['controller']} {s['label']}": (s["controller"], s["gains"]) for s in tuned_report["gain_sets"]
+            if s["label"] != "paper"}
+    try:
+        from ehss_sym.control_export import plot_loop_bode
+
+        fig = plot_loop_bode(sc, sets)
+    except (ImportError, InputError) as exc:
+        from matplotlib.figure import Figure
+
+        fig = Figure(figsize=(6, 1.5))
+        fig.text(0.05, 0.5, f"no Bode figure: {exc}")
+    return figure_bytes(fig)
 
 
 def robustness_lines(rob: dict) -> list[str]:
@@ -502,6 +523,7 @@ def run(args, log) -> dict:
     v["wall_time_s"] = round(time.perf_counter() - t0, 1)
     files: dict[str, bytes] = dict(tuned_files)
     files.update(rob_files)
+    files[BODE_FIGURE] = bode_png(sc, tuned_report)
     with fig_tmp:
         for name in figs:
             with open(os.path.join(fig_dir, name), "rb") as fh:
