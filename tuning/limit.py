@@ -124,10 +124,28 @@ def nlp_margins(m: DesignMargins) -> tuple[DesignMargins, bool]:
     return m, False
 
 
+def judge(sc: Scenario, margins: DesignMargins, res: OCPResult):
+    """CVODES re-simulation of ``res.current`` on the exact plant and the reasons it does not count."""
+    check = simulate_open_loop(sc, res.current, margins)
+    agree = None if check.mae_mm is None else abs(check.mae_mm - res.mae_mm) / res.mae_mm
+    reasons = []
+    if not check.margins_hold:
+        reasons.append(f"re-simulation {check.domain.status}, margin violations {check.margin_violation}")
+    if agree is None or agree > AGREEMENT_RTOL:
+        reasons.append(f"NLP and CVODES MAE differ by {agree if agree is None else f'{agree:.3%}'}")
+    return check, reasons
+
+
+def round_entry(res: OCPResult, check, reasons: list) -> dict:
+    return {"status": res.status, "iterations": res.iterations, "wall_time_s": round(res.wall_s, 2),
+            "mae_mm": res.mae_mm, "verified_mae_mm": check.mae_mm, "verified": not reasons}
+
+
 def solve_profile(sc: Scenario, margins: DesignMargins, pd_gains: dict, settings: OCPSettings, log,
                   rounds: int = 1) -> tuple[dict, OCPResult, object]:
     """Solve, then (up to ``rounds`` - 1 times, while IPOPT has not converged) continue from the last
-    point with its multipliers; keep the lower NLP MAE. Re-simulate with CVODES and judge it."""
+    point with its multipliers; every round is re-simulated with CVODES and judged, and the best verified
+    round is kept (else the lowest NLP MAE, reported ``not_verified``)."""
     m_nlp, capped = nlp_margins(margins)
     warm = simulate(sc, "pd", pd_gains, integrator="rk", substeps=settings.substeps)
     if warm.domain.stop_index is not None:
@@ -136,33 +154,31 @@ def solve_profile(sc: Scenario, margins: DesignMargins, pd_gains: dict, settings
     cur = np.zeros(sc.n_samples)
     cur[: len(warm.current)] = np.clip(warm.current, -m_nlp.current_limit, m_nlp.current_limit)
     res = solve_limit(sc, m_nlp, cur, WX, settings)
-    log(f"  IPOPT {res.status} after {res.iterations} iterations, {res.wall_s:.1f} s; NLP MAE {res.mae_mm:.4f} mm")
-    rounds_log = [{"status": res.status, "iterations": res.iterations, "wall_time_s": round(res.wall_s, 2),
-                   "mae_mm": res.mae_mm}]
+    check, reasons = judge(sc, margins, res)
+    log(f"  IPOPT {res.status} after {res.iterations} iterations, {res.wall_s:.1f} s; NLP MAE {res.mae_mm:.4f} mm; "
+        f"CVODES {check.mae_mm} mm, {'verified' if not reasons else 'not verified'}")
+    rounds_log = [round_entry(res, check, reasons)]
+    best = (res, check, reasons)
+    total_iter, total_wall = res.iterations, res.wall_s
     for _ in range(rounds - 1):
         if res.success:
             break
-        nxt = solve_limit(sc, m_nlp, res.current, settings=settings, warm_w=res.w, warm_lam=res.lam)
-        log(f"  next round (warm start with multipliers): IPOPT {nxt.status} after {nxt.iterations} iterations, "
-            f"{nxt.wall_s:.1f} s; NLP MAE {nxt.mae_mm:.4f} mm")
-        rounds_log.append({"status": nxt.status, "iterations": nxt.iterations, "wall_time_s": round(nxt.wall_s, 2),
-                           "mae_mm": nxt.mae_mm})
-        if nxt.mae_mm <= res.mae_mm or nxt.success:
-            nxt.iterations += res.iterations
-            nxt.wall_s += res.wall_s
-            res = nxt
-        else:
-            res.iterations += nxt.iterations
-            res.wall_s += nxt.wall_s
-    check = simulate_open_loop(sc, res.current, margins)
+        res = solve_limit(sc, m_nlp, res.current, settings=settings, warm_w=res.w, warm_lam=res.lam)
+        check, reasons = judge(sc, margins, res)
+        total_iter, total_wall = total_iter + res.iterations, total_wall + res.wall_s
+        log(f"  next round (warm start with multipliers): IPOPT {res.status} after {res.iterations} iterations, "
+            f"{res.wall_s:.1f} s; NLP MAE {res.mae_mm:.4f} mm; CVODES {check.mae_mm} mm, "
+            f"{'verified' if not reasons else 'not verified'}")
+        rounds_log.append(round_entry(res, check, reasons))
+        # keep the best verified round (a later round may exploit the discretisation and fail the check)
+        if (not reasons and (best[2] or check.mae_mm < best[1].mae_mm)) or (best[2] and reasons
+                                                                              and res.mae_mm < best[0].mae_mm):
+            best = (res, check, reasons)
+    res, check, reasons = best
+    res.iterations, res.wall_s = total_iter, total_wall
     agree = None if check.mae_mm is None else abs(check.mae_mm - res.mae_mm) / res.mae_mm
-    reasons = []
-    if not check.margins_hold:
-        reasons.append(f"re-simulation {check.domain.status}, margin violations {check.margin_violation}")
-    if agree is None or agree > AGREEMENT_RTOL:
-        reasons.append(f"NLP and CVODES MAE differ by {agree if agree is None else f'{agree:.3%}'}")
     status = "verified" if not reasons else "not_verified"
-    log(f"  CVODES re-simulation: MAE {check.mae_mm} mm, {check.domain.status}, rel. diff {agree}; {status}")
+    log(f"  kept: NLP MAE {res.mae_mm:.4f} mm, CVODES {check.mae_mm} mm ({check.domain.status}); {status}")
     n_active = {k: len(v) for k, v in res.active.items()}
     entry = {
         "mae_mm": res.mae_mm,
