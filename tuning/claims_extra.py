@@ -196,13 +196,14 @@ def inside_scenario_file(directory: str) -> str:
 
 
 def tune_inside(log, quiet: bool) -> dict:
-    """Tune both controllers on the amplitude-0.6 scenario with ``tuning.optimize`` (default settings)."""
+    """Tune both controllers on the amplitude-0.6 scenario with ``tuning.optimize`` (default settings, the
+    nominal ``tuned`` sets only: the robust sets there would add about ten minutes)."""
     from . import optimize
 
     with tempfile.TemporaryDirectory(prefix="ehss_inside_") as tmp:
         toml = inside_scenario_file(tmp)
         log(f"  tuning both controllers on the amplitude-{INSIDE_AMPLITUDE} scenario (python -m tuning.optimize)")
-        code = optimize.main(["--scenario", toml, "--out", tmp] + (["--quiet"] if quiet else []))
+        code = optimize.main(["--scenario", toml, "--out", tmp, "--sets", "tuned"] + (["--quiet"] if quiet else []))
         if code != 0:
             raise RuntimeError(f"tuning on the inside scenario failed with exit status {code}")
         with open(os.path.join(tmp, "tuned_gains.json"), encoding="utf-8") as fh:
