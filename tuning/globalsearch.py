@@ -1,7 +1,7 @@
 """Global phase: seeded screening of the box, then CMA-ES (``cma``) by ask/tell over batches.
 
 Each independent run r (seed derived from the user's seed and r, never from a worker) draws
-``screen`` points uniformly in the unit box (``tuning.space``), evaluates them in one batch through
+``screen`` points (at most half the run's budget) uniformly in the unit box (``tuning.space``), evaluates them in one batch through
 the fast path (``ehss_sym.batch``), starts CMA-ES at the best of them with sigma0 = 0.2 of the box,
 and asks for populations that the same batch path evaluates; when CMA-ES stops before the budget
 is spent it restarts from the next-best screened point with twice the population (IPOP-CMA-ES). The fitness of a gain set is its
@@ -148,7 +148,7 @@ def global_run(ev: Evaluator, run: int, seed: int, max_evals: int, x0=None, log=
     s = run_seed(seed, run)
     rng = np.random.default_rng(s)
     n = ev.space.n
-    U0 = screening_points(ev.space, rng, screen)
+    U0 = screening_points(ev.space, rng, max(1, min(screen, max_evals // 2)))  # at least half for CMA-ES
     if x0 is not None:
         U0 = np.vstack([np.clip(np.asarray(x0, float), 0, 1), U0])
     f0 = ev(U0)
