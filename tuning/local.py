@@ -64,8 +64,11 @@ class Certificate:
     ``iteration limit``, ``non-finite evaluation``."""
 
     def as_dict(self) -> dict:
-        return {"converged": self.converged, "optimality": self.optimality, "tolerance": self.tolerance,
-                "feasibility": self.feasibility, "active": self.active, "method": self.method,
+        def num(x):
+            return float(x) if np.isfinite(x) else None  # no inf/NaN as a number in the JSON
+
+        return {"converged": self.converged, "optimality": num(self.optimality), "tolerance": self.tolerance,
+                "feasibility": num(self.feasibility), "active": self.active, "method": self.method,
                 "iterations": self.iterations, "reason": self.reason}
 
 
@@ -74,13 +77,14 @@ class _Memo:
 
     def __init__(self, problem: DesignProblem, members):
         self.problem, self.members = problem, list(members)
-        self.key, self.val, self.count = None, None, 0
+        self.key, self.val, self.count, self.finite = None, None, 0, True
 
     def __call__(self, u) -> Values:
         key = tuple(np.asarray(u, float))
         if key != self.key:
             self.count += 1
             v = self.problem.member_values(np.asarray(u, float), self.members)
+            self.finite = v.finite
             if not v.finite:
                 nm, nc, n = len(self.members), len(self.problem.active_rows), len(u)
                 v = Values(np.full(nm, 1e6), np.zeros((nm, n)), np.full((nm, nc), 10.0), np.zeros((nm, nc, n)),
@@ -177,7 +181,8 @@ def local_solve(problem: DesignProblem, u0, members=(0,), max_iter: int = 150, k
         cand = np.clip(np.asarray(res.x[:n], float), lo, hi)
         vc = memo(cand)
         mc = _merit(vc, kind)
-        better = mc[0] < merit[0] or (mc[0] == merit[0] == 0.0 and mc[1] < merit[1])
+        # a candidate where the loop blows up is never taken, whatever its stand-in values say
+        better = memo.finite and (mc[0] < merit[0] or (mc[0] == merit[0] == 0.0 and mc[1] < merit[1]))
         if better:
             interior = np.all((cand > lo + 1e-9 * delta) | (lo <= 0.0)) and np.all((cand < hi - 1e-9 * delta) | (hi >= 1.0))
             at_edge = bool(np.any(np.abs(cand - u) > 0.99 * delta)) or not interior

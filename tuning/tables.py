@@ -28,7 +28,7 @@ def _cert(s):
     if not c:
         return None
     return f"{'converged' if c['converged'] else 'NOT converged'} (KKT {c['optimality']:.1e} <= {c['tolerance']:.0e})" \
-        if c["converged"] else f"NOT converged (KKT {c['optimality']:.1e})"
+        if c["converged"] else ("NOT converged (KKT " + ("n/a" if c["optimality"] is None else f"{c['optimality']:.1e}") + ")")
 
 
 def _agree(s):
