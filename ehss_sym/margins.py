@@ -63,6 +63,18 @@ class DesignMargins:
                              f"{1e3 * params.stroke:.4f} mm")
         return s
 
+    def excess(self, params: PlantParameters, extremes, i_absmax: float | None = None) -> float:
+        """Worst normalised excess over the margins (<= 0: inside) of a run with ``extremes`` =
+        (y_max, y_min, P1_max, P1_min, P2_max, P2_min) [m, Pa] and max |i| [A] (checked only with a
+        current limit and a value); stroke terms over V0/A1, pressure terms over Ps - Pr."""
+        y_max, y_min, p1_max, p1_min, p2_max, p2_min = (float(x) for x in extremes)
+        s_lim, (lo, hi), span = self.stroke_limit(params), self.pressure_bounds(params), params.Ps - params.Pr
+        v = [(y_max - s_lim) / params.stroke, (-y_min - s_lim) / params.stroke, (p1_max - hi) / span,
+             (lo - p1_min) / span, (p2_max - hi) / span, (lo - p2_min) / span]
+        if self.current_limit is not None and i_absmax is not None:
+            v.append((float(i_absmax) - self.current_limit) / self.current_limit)
+        return max(v)
+
     def as_dict(self) -> dict:
         return {"pressure_margin": self.pressure, "stroke_margin_mm": self.stroke_mm,
                 "current_limit_a": self.current_limit}

@@ -42,18 +42,8 @@ STALL_RTOL = 1e-3
 
 def violation(res, k: int, members_params, margins: DesignMargins) -> float:
     """Normalised worst excess of run k over the margins (<= 0: inside), from a batch's extremes."""
-    par = members_params
-    ext = res.extremes[k]
-    s_lim = margins.stroke_limit(par)
-    lo, hi = margins.pressure_bounds(par)
-    span = par.Ps - par.Pr
-    v = [(ext[0] - s_lim) / par.stroke, (-ext[1] - s_lim) / par.stroke,
-         (ext[2] - hi) / span, (lo - ext[3]) / span, (ext[4] - hi) / span, (lo - ext[5]) / span]
-    if margins.current_limit is not None:
-        i_abs = getattr(res, "i_absmax", None)
-        if i_abs is not None:
-            v.append((i_abs[k] - margins.current_limit) / margins.current_limit)
-    return float(max(v))
+    i_abs = getattr(res, "i_absmax", None)
+    return margins.excess(members_params, res.extremes[k], None if i_abs is None else i_abs[k])
 
 
 def fitness_of(res, k: int, member: Scenario, margins: DesignMargins) -> float:

@@ -110,14 +110,8 @@ def _sim_inside(r, margins: DesignMargins, params) -> tuple[bool, float]:
     """Whether a SimResult stayed inside the margins, and its worst normalised excess."""
     if r.status != "ok":
         return False, float("inf")
-    lo, hi = margins.pressure_bounds(params)
-    s_lim, span = margins.stroke_limit(params), params.Ps - params.Pr
-    ex = [(float(np.max(np.abs(r.y))) - s_lim) / params.stroke,
-          (float(np.max(r.P1)) - hi) / span, (lo - float(np.min(r.P1))) / span,
-          (float(np.max(r.P2)) - hi) / span, (lo - float(np.min(r.P2))) / span]
-    if margins.current_limit is not None:
-        ex.append((float(np.max(np.abs(r.current))) - margins.current_limit) / margins.current_limit)
-    worst = max(ex)
+    ext = (np.max(r.y), np.min(r.y), np.max(r.P1), np.min(r.P1), np.max(r.P2), np.min(r.P2))
+    worst = margins.excess(params, ext, float(np.max(np.abs(r.current))) if len(r.current) else None)
     return worst <= 0, worst
 
 
