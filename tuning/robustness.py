@@ -131,11 +131,8 @@ def run_record(row: tuple, params, margins: DesignMargins) -> RunRecord:
     i_absmax = None if i_absmax is None else float(i_absmax)
     if status in ("invalid", "diverged"):
         return RunRecord(status, mae_mm, n_valid, i_absmax, None, None, False)
-    y_max, y_min, p1_max, p1_min, p2_max, p2_min = extremes
-    lo, hi = margins.pressure_bounds(params)
-    held = (lo <= p1_min and p1_max <= hi and lo <= p2_min and p2_max <= hi
-            and max(y_max, -y_min) <= margins.stroke_limit(params)
-            and (margins.current_limit is None or (i_absmax is not None and i_absmax <= margins.current_limit)))
+    held = (margins.excess(params, extremes, i_absmax) <= 0
+            and (margins.current_limit is None or i_absmax is not None))
     return RunRecord(status, mae_mm, n_valid, i_absmax, 1e3 * stroke_m, pressure_pa / (params.Ps - params.Pr),
                      status == "ok" and held)
 
