@@ -62,6 +62,14 @@ def _shutdown_pools() -> None:
 atexit.register(_shutdown_pools)
 
 
+def _in_worker() -> bool:
+    """Whether this process is itself a pool worker: a task there never opens a pool of its own (a
+    forked worker has no pool threads, and a nested pool would only oversubscribe the cores)."""
+    import multiprocessing
+
+    return multiprocessing.parent_process() is not None
+
+
 class LocalExecutor:
     """A persistent pool of forked worker processes (created on first use, reused)."""
 
@@ -77,7 +85,7 @@ class LocalExecutor:
 
     def map(self, fn, items) -> list:
         items = list(items)
-        if self.workers < 2 or len(items) < 2 or not hasattr(os, "fork"):
+        if self.workers < 2 or len(items) < 2 or not hasattr(os, "fork") or _in_worker():
             return [fn(x) for x in items]
         return list(self._pool().map(fn, items))
 

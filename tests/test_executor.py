@@ -116,3 +116,20 @@ def test_killing_a_worker_mid_sweep_still_gives_the_complete_identical_result(cl
     got = np.hstack(out["r"])
     assert got.shape == ref.shape and got.tobytes() == ref.tobytes()
     assert victim not in cluster.run(os.getpid).values()
+
+
+def _square(x):
+    return x * x
+
+
+def _nested_sum(n):
+    """A task that maps again: inside a pool worker the inner map must run in that worker."""
+    return sum(LocalExecutor(2).map(_square, range(n)))
+
+
+def test_a_task_that_maps_again_runs_its_map_in_its_worker():
+    """The tuner's runs are pool tasks whose batches call the executor again: the nested map must
+    not open a pool of its own (a forked worker has no pool threads: it hung) and gives the sums
+    n(n-1)(2n-1)/6."""
+    out = LocalExecutor(2).map(_nested_sum, [3, 4, 5])
+    assert out == [n * (n - 1) * (2 * n - 1) // 6 for n in (3, 4, 5)]

@@ -27,7 +27,7 @@ from tuning.space import SearchSpace
 
 SHORT = ["--horizon", "1", "--runs", "2", "--evals", "150", "--max-iter", "150", "--sets", "tuned", "--quiet"]
 FILES = ("tuned_gains.json", "tuned_gains.csv", "tuned_gains.md", "tuned_gains.tex")
-WALL_KEYS = ("wall_s", "wall_time_s")
+WALL_KEYS = ("work_s", "wall_time_s")
 
 
 def _strip_walls(obj):
@@ -241,7 +241,7 @@ def test_interrupted_run_leaves_previous_files(tmp_path, monkeypatch, capsys):
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(optimize, "tune", interrupted)
+    monkeypatch.setattr(optimize, "tune_many", interrupted)
     assert optimize.main(["--controller", "pd", "--out", str(tmp_path)] + SHORT) == 130
     for name in FILES:
         assert (tmp_path / name).read_text() == f"previous {name}\n"

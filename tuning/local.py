@@ -44,6 +44,13 @@ ACTIVE_TOL = 1e-4
 """A constraint (or bound, or epigraph row) within this of its limit enters the KKT system."""
 TRUST0 = 0.02
 """Initial trust box half-width (fraction of the unit box)."""
+CALL_ITER = 200
+"""SLSQP iterations per call (one trust box). Each call starts SLSQP's quasi-Newton matrix afresh, so
+short calls throw the curvature away: measured from the committed ADRC winner, 600 iterations in calls
+of 25 ended at 110.39 mm, in calls of 200 at 109.78 mm; PD's third run went from its iteration limit
+to converged (KKT 1e-8 in 133 iterations). In the default run (from the global answers) ADRC tuned
+ended at 110.42 mm (110.39 with calls of 25) and tuned_b0 at 109.03 mm (109.88): neither is
+certified either way."""
 
 
 @dataclass
@@ -157,8 +164,10 @@ class LocalResult:
     certificate: Certificate
 
 
-def local_solve(problem: DesignProblem, u0, members=(0,), max_iter: int = 150, kind: str | None = None) -> LocalResult:
-    """Minimise the surrogate over ``members`` (``kind``, default ``single``/``worst``) from u0."""
+def local_solve(problem: DesignProblem, u0, members=(0,), max_iter: int = 150, kind: str | None = None,
+                call_iter: int = CALL_ITER) -> LocalResult:
+    """Minimise the surrogate over ``members`` (``kind``, default ``single``/``worst``) from u0, in SLSQP
+    calls of at most ``call_iter`` iterations."""
     n = problem.space.n
     members = list(members)
     kind = kind or ("single" if len(members) == 1 else "worst")
@@ -175,7 +184,7 @@ def local_solve(problem: DesignProblem, u0, members=(0,), max_iter: int = 150, k
         f, df, cons, dcons = _problem_funcs(memo, n, kind)
         res = so.minimize(f, x0, jac=df, method="SLSQP", bounds=bounds,
                           constraints=[{"type": "ineq", "fun": cons, "jac": dcons}],
-                          options={"maxiter": max(1, min(25, max_iter - total)), "ftol": 1e-14})
+                          options={"maxiter": max(1, min(call_iter, max_iter - total)), "ftol": 1e-14})
         total += max(int(res.nit), 1)
         message = str(res.message)
         cand = np.clip(np.asarray(res.x[:n], float), lo, hi)

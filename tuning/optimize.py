@@ -46,7 +46,7 @@ from .objective import EPS_M
 from .problem import KS_RHO
 from .space import SearchSpace, parse_bounds
 from .tables import TABLE_FILES, attach_limit_ratios, markdown_text, write_tables
-from .tuner import tune
+from .tuner import PrintLog, TuneTask, tune_many
 
 PROG = "optimize"
 SETS = ("tuned", "tuned_b0", "robust")
@@ -107,7 +107,8 @@ def build_parser() -> OneLineArgumentParser:
     p.add_argument("--seed", type=seed_type, default=0,
                    help=f"seed of every randomised part, an integer 0 .. {SEED_MAX} (default 0)")
     p.add_argument("--max-iter", type=max_iter_type, default=None, metavar="N",
-                   help="SLSQP iterations per answer, a hard limit (default: PD 200, ADRC 600)")
+                   help=f"SLSQP iterations per answer, a hard limit (default: PD 200, ADRC 600; robust sets: per "
+                        f"scenario-exchange round, default {ROBUST_MAX_ITER})")
     p.add_argument("--free", default="", metavar="NAME[,NAME]",
                    help="also tune these gains (ADRC's b0 is fixed at Table II's value unless freed)")
     p.add_argument("--bounds", default=None, metavar="NAME=LO:HI,...",
@@ -202,16 +203,6 @@ def gain_set(scenario: Scenario, cfg, label: str, gains: list[float], margins: D
     return entry
 
 
-def spectral_radius_or_none(scenario: Scenario, ctrl: str, gains, substeps: int) -> float | None:
-    """The sampled loop's spectral radius, or None where the linearisation is not finite (e.g. a plant
-    whose paper gains blow up at once, beta = 1e300)."""
-    try:
-        rho = loop_spectral_radius(scenario, ctrl, gains, substeps)
-    except np.linalg.LinAlgError:
-        return None
-    return rho if np.isfinite(rho) else None
-
-
 def stability_margins(scenario: Scenario, controller: str, gains) -> dict | None:
     """Gain/phase/delay margins and Ms of the loop broken at the valve (python-control), if available."""
     try:
@@ -243,57 +234,56 @@ def spectral_radius_or_none(scenario: Scenario, ctrl: str, gains, substeps: int)
 def run(args, prep, log) -> dict:
     sc = prep["scenario"]
     t_start = time.perf_counter()
-    gain_sets, searches, flags = [], {}, []
-    ex = prep["executor"]
+    gain_sets, searches, flags = {}, {}, []
+    tasks = []
     for ctrl in prep["controllers"]:
         cfg = loop_config(sc, ctrl, args.mode, "rk", args.substeps)
         paper = gains_vector(default_gains(ctrl))
-        gain_sets.append(gain_set(sc, cfg, "paper", paper, DesignMargins()))
+        gain_sets[ctrl] = [gain_set(sc, cfg, "paper", paper, DesignMargins())]
         evals = args.evals or DEFAULT_EVALS[ctrl]
-        jobs = []
         for label in prep["labels"]:
             if label == "tuned_b0" and ctrl != "adrc":
                 continue
             free = free_gains(ctrl, prep["extra"] + (["b0"] if label == "tuned_b0" else []))
             space = SearchSpace.build(ctrl, free, paper, prep["bounds"][ctrl])
-            if label == "robust":
-                uset = prep["uncertainty"]
-                margins = _margins(args, uset.margins)
-                members = _robust_members(sc, uset, args.seed)
-                jobs.append((label, space, margins, members, min(args.runs, ROBUST_RUNS),
-                             max(1, int(evals * ROBUST_EVALS_FACTOR))))
-            else:
-                jobs.append((label, space, prep["margins"], (sc,), args.runs, evals))
-        for label, space, margins, members, runs, ev in jobs:
+            robust = label == "robust"
+            margins = _margins(args, prep["uncertainty"].margins) if robust else prep["margins"]
+            members = _robust_members(sc, prep["uncertainty"], args.seed) if robust else (sc,)
+            runs = min(args.runs, ROBUST_RUNS) if robust else args.runs
+            ev = max(1, int(evals * ROBUST_EVALS_FACTOR)) if robust else evals
+            max_iter = args.max_iter or (ROBUST_MAX_ITER if robust else DEFAULT_MAX_ITER[ctrl])
             log(f"[{label} {ctrl}] tuning {', '.join(space.free)} over {len(members)} plant(s), margins "
                 f"{margins.as_dict()}: {runs} global runs of {ev} simulations")
-            res = tune(label, space, cfg, members, margins, runs=runs, seed=args.seed, max_evals=ev,
-                       max_iter=args.max_iter or (ROBUST_MAX_ITER if label == "robust" else DEFAULT_MAX_ITER[ctrl]),
-                       objective=args.robust_objective if label == "robust" else "single",
-                       compiled=not args.no_compile, executor=ex, ks_rho=args.ks_rho, log=log)
-            searches[f"{ctrl}/{label}"] = {
-                "free": list(space.free), "bounds": space.as_dict(), "design_margins": margins.as_dict(),
-                "members": len(members), "wall_s": round(res.wall_s, 2),
-                "global_runs": [{"run": g.run + 1, "seed": g.seed, "best_fitness_mm": g.best_fitness,
-                                 "generations": g.generations, "evaluations": g.evaluations, "stop": g.stop}
-                                for g in res.global_runs],
-                "answers": [a.as_dict(ctrl) for a in res.answers]}
-            flags += [f"{ctrl}: {f}" for f in res.flags]
-            if res.best is None:
-                continue
-            b = res.best
-            entry = gain_set(sc, cfg, label, b.gains, margins)
-            cert = b.certificate.as_dict()
-            entry.update(certificate={k: cert[k] for k in ("converged", "optimality", "tolerance", "method",
-                                                           "iterations")},
-                         termination=cert["reason"], ks_gap=b.ks_gap, free=list(space.free),
-                         agreement={"runs": len(res.global_runs), "within_0.5%": res.agreement},
-                         check=b.check)
-            if label == "robust":
-                entry.update(worst_mae_mm=b.worst_mae_mm, nominal_mae_mm=entry["mae_mm"],
-                             uncertainty_set=prep["uncertainty"].name, robust_objective=args.robust_objective,
-                             check_members=len(members) - 1, active_members=len(b.active_members))
-            gain_sets.append(entry)
+            tasks.append(TuneTask(label, space, cfg, tuple(members), margins, runs, args.seed, ev, max_iter,
+                                  args.robust_objective if robust else "single", compiled=not args.no_compile,
+                                  ks_rho=args.ks_rho))
+    # every set's runs share the workers (one map); the sets' answers do not depend on it
+    for task, res in zip(tasks, tune_many(tasks, prep["executor"], log)):
+        ctrl, label, space, margins, members = task.cfg.controller, task.label, task.space, task.margins, task.members
+        searches[f"{ctrl}/{label}"] = {
+            "free": list(space.free), "bounds": space.as_dict(), "design_margins": margins.as_dict(),
+            "members": len(members), "work_s": round(res.work_s, 2),
+            "global_runs": [{"run": g.run + 1, "seed": g.seed, "best_fitness_mm": g.best_fitness,
+                             "generations": g.generations, "evaluations": g.evaluations, "stop": g.stop}
+                            for g in res.global_runs],
+            "answers": [a.as_dict(ctrl) for a in res.answers]}
+        flags += [f"{ctrl}: {f}" for f in res.flags]
+        if res.best is None:
+            continue
+        b = res.best
+        entry = gain_set(sc, task.cfg, label, b.gains, margins)
+        cert = b.certificate.as_dict()
+        entry.update(certificate={k: cert[k] for k in ("converged", "optimality", "tolerance", "method",
+                                                       "iterations")},
+                     termination=cert["reason"], ks_gap=b.ks_gap, free=list(space.free),
+                     agreement={"runs": len(res.global_runs), "within_0.5%": res.agreement},
+                     check=b.check)
+        if label == "robust":
+            entry.update(worst_mae_mm=b.worst_mae_mm, nominal_mae_mm=entry["mae_mm"],
+                         uncertainty_set=prep["uncertainty"].name, robust_objective=args.robust_objective,
+                         check_members=len(members) - 1, active_members=len(b.active_members))
+        gain_sets[ctrl].append(entry)
+    gain_sets = [s for ctrl in prep["controllers"] for s in gain_sets[ctrl]]
     bound_mm = 1e3 * stroke_bound_closed_form(sc)
     for s in gain_sets:
         if s["label"] != "paper" and s["mae_mm"] is not None and s["mae_mm"] < bound_mm * (1 - 1e-6):
@@ -326,9 +316,8 @@ def main(argv: list[str] | None = None) -> int:
     if args is None:
         return status
 
-    def log(msg: str) -> None:
-        if not args.quiet:
-            print(msg, file=sys.stderr if args.json == "-" else sys.stdout, flush=True)
+    # picklable, so the tuner's worker processes report their progress too
+    log = PrintLog(None if args.quiet else "stderr" if args.json == "-" else "stdout")
 
     def body() -> None:
         prep = prepare(args)

@@ -8,6 +8,12 @@ the answers that are certified ``converged``, inside the margins and pass the tr
 other integrator at tight tolerance; a horizon twice as long). It also counts how many
 independent runs reached the winner's value within ``AGREE_RTOL``.
 
+Each independent run, its global phase and the local phase from its best point, is one task of the
+executor (``ehss_sym.executor``): the runs go to the workers side by side, each one serial inside
+(a CMA-ES population of 9-16 is too small a batch to split), and each is seeded by (seed, run)
+alone, so the answers are the same numbers on any number of workers. With one worker the runs go
+one after the other and the batches use the executor instead.
+
 Robust tuning (``members`` = the nominal plant plus the check set of ``tuning.uncertainty``) uses
 scenario exchange: the local phase starts with the nominal plant alone; after each solve every
 member of the check set is re-simulated exactly in one batch, and the members that leave the
@@ -16,6 +22,7 @@ of the check set does (then the worst case over the check set is the one the sol
 """
 from __future__ import annotations
 
+import sys
 import time
 from dataclasses import dataclass, field
 
@@ -38,7 +45,12 @@ TRUST_RTOL = 1e-4
 LONG_FACTOR = 2.0
 """The winner is re-simulated over this many tuning horizons and must stay inside the margins."""
 MAX_ROUNDS = 8
-"""Scenario-exchange rounds of robust tuning (each a local phase of at most ``max_iter`` iterations)."""
+"""Scenario-exchange rounds of robust tuning, each a local phase of at most ``max_iter`` iterations."""
+ROBUST_CALL_ITER = 25
+"""SLSQP iterations per call in the exchange rounds (``tuning.local.CALL_ITER`` is 200 for one plant).
+Measured on the ADRC robust set: with calls of 200 (and 240 iterations shared by the rounds) both
+answers went ``invalid`` within twice the horizon on the nominal plant and failed the trust check;
+with calls of 25 and 150 iterations per round the answers pass it (and the Monte Carlo check)."""
 NEW_PER_ROUND = 3
 """Members added to the active set per exchange round (the worst ones first)."""
 
@@ -87,7 +99,9 @@ class TuneResult:
     agreement: int
     """Independent runs whose answer is within AGREE_RTOL of the winner's value."""
     flags: list[str]
-    wall_s: float
+    work_s: float
+    """Seconds of work on this set: its runs (summed over the workers that ran them, since the sets'
+    runs share the workers) plus its polish and checks."""
 
 
 def exact_members(space: SearchSpace, cfg, members, gains, margins: DesignMargins, compiled=True, executor=None):
@@ -133,46 +147,88 @@ def trust_check(cfg, scenario, gains, mae_mm: float, margins: DesignMargins) -> 
             "long_mae_mm": rl.metrics.mae_mm, "passed": bool(passed)}
 
 
-def tune(*args, **kwargs) -> "TuneResult":
-    """Tune one gain set (see ``_tune``), with BLAS held to one thread: SciPy's SLSQP calls BLAS, whose
-    rounding depends on its thread count (measured: other gains with OPENBLAS_NUM_THREADS=1 and 2)."""
-    from threadpoolctl import threadpool_limits
+@dataclass(frozen=True)
+class TuneTask:
+    """What to tune for one gain set (``tune``'s arguments): ``members[0]`` is the nominal plant; with
+    several members the set is tuned robustly over them (module docstring)."""
 
-    with threadpool_limits(limits=1):
-        return _tune(*args, **kwargs)
+    label: str
+    space: SearchSpace
+    cfg: object
+    members: tuple
+    margins: DesignMargins
+    runs: int
+    seed: int
+    max_evals: int
+    max_iter: int
+    objective: str = "single"
+    global_members: tuple | None = None
+    compiled: bool = True
+    ks_rho: float = KS_RHO
+    x0: object = None
+
+    def jobs(self) -> list["RunJob"]:
+        robust = len(self.members) > 1
+        gm = tuple(self.global_members) if self.global_members else tuple(self.members[:1])
+        first = self.max_iter if robust else max(1, (2 * self.max_iter) // 3)
+        return [RunJob(self.label, self.space, self.cfg, tuple(self.members), gm, self.margins, r, self.runs,
+                       self.seed, self.max_evals, first, self.objective, self.compiled, self.ks_rho,
+                       self.x0 if r == 0 else None) for r in range(self.runs)]
 
 
-def _tune(label: str, space: SearchSpace, cfg, members, margins: DesignMargins, *, runs: int, seed: int,
+def tune(label: str, space: SearchSpace, cfg, members, margins: DesignMargins, *, runs: int, seed: int,
          max_evals: int, max_iter: int, objective: str = "single", global_members=None, compiled: bool = True,
          executor=None, ks_rho: float = KS_RHO, x0=None, log=None) -> TuneResult:
-    """Tune one gain set (module docstring). ``members[0]`` is the nominal plant."""
-    t0 = time.perf_counter()
+    """Tune one gain set (module docstring); ``tune_many`` with one ``TuneTask``."""
+    task = TuneTask(label, space, cfg, tuple(members), margins, runs, seed, max_evals, max_iter, objective,
+                    global_members, compiled, ks_rho, x0)
+    return tune_many([task], executor, log)[0]
+
+
+def tune_many(tasks, executor=None, log=None) -> list[TuneResult]:
+    """Tune several gain sets: the independent runs of all of them are one executor map (longest
+    first, so two workers stay busy to the end), then each set's polish, checks and winner in turn.
+    BLAS is held to one thread: SciPy's SLSQP calls BLAS, whose rounding depends on its thread count
+    (measured: other gains with OPENBLAS_NUM_THREADS=1 and 2)."""
+    from threadpoolctl import threadpool_limits
+
     say = log or (lambda msg: None)
-    ctrl = cfg.controller
-    members = tuple(members)
-    robust = len(members) > 1
-    gm = tuple(global_members) if global_members else members[:1]
-    ev = Evaluator(space, cfg, gm, margins, compiled, executor)
-    problem = DesignProblem(space, cfg, members, margins, ks_rho, compiled, executor if robust else None)
-    granted = []
-    for r in range(runs):
-        def glog(gen, f, _r=r):
-            say(f"[{label} {ctrl}] global run {_r + 1}/{runs} generation {gen}: best fitness {f:.4f} mm")
-        if robust:
-            g = _robust_global(space, cfg, members, margins, r, seed, max_evals, compiled, executor, glog)
+    jobs = [(t, j) for t, task in enumerate(tasks) for j in task.jobs()]
+    with threadpool_limits(limits=1):
+        if len(jobs) > 1 and getattr(executor, "workers", 1) > 1:
+            # runs in parallel, each one serial inside; the kernels are built here first, so the
+            # workers load them from the disk cache instead of compiling them twice
+            for task in tasks:
+                _prebuild(task.jobs()[0])
+            order = sorted(range(len(jobs)), key=lambda k: (-_job_weight(jobs[k][1]), k))
+            task_log = log if isinstance(log, PrintLog) else None
+            done = executor.map(run_job, [(jobs[k][1], task_log) for k in order])
+            outs = [None] * len(jobs)
+            for k, out in zip(order, done):
+                outs[k] = out
         else:
-            g = global_run(ev, r, seed, max_evals, x0=x0 if r == 0 else None, log=glog)
-        granted.append(g)
-        say(f"[{label} {ctrl}] global run {r + 1}/{runs}: {g.generations} generations, {g.evaluations} runs, "
-            f"best {g.best_fitness:.4f} mm ({'feasible' if g.feasible else 'infeasible'}), CMA-ES stop: {g.stop}")
-    answers = []
-    starts = [g for g in granted if g.feasible]
-    if robust:  # the exchange is costly: refine the two best distinct global answers
-        starts = sorted(starts, key=lambda g: g.best_fitness)[:2]
-    first = max_iter if robust else max(1, (2 * max_iter) // 3)
-    for g in starts:
-        a = _refine(problem, g, members, margins, first, objective, compiled, executor, say, label)
-        answers.append(a)
+            outs = [run_job((j, say), executor) for _, j in jobs]
+        return [_finish(task, [o for (t, _), o in zip(jobs, outs) if t == i], executor, say)
+                for i, task in enumerate(tasks)]
+
+
+def _job_weight(job: "RunJob") -> float:
+    """Rough cost of a run, for the order of the map only (never for a result)."""
+    n = len(job.members)
+    return job.max_evals * (1 + min(n - 1, GLOBAL_STRESS)) + 50 * job.max_iter * min(n, 10) * job.space.n
+
+
+def _finish(task: TuneTask, outs, executor, say) -> TuneResult:
+    """Polish, trust checks and the winner of one set from its runs' (global run, answer, seconds)."""
+    t0 = time.perf_counter()
+    label, space, cfg, members, margins = task.label, task.space, task.cfg, task.members, task.margins
+    objective, compiled, max_iter = task.objective, task.compiled, task.max_iter
+    ctrl = cfg.controller
+    robust = len(members) > 1
+    granted = [g for g, _, _ in outs]
+    answers = [a for _, a, _ in outs if a is not None]
+    busy = sum(sec for _, _, sec in outs)
+    problem = DesignProblem(space, cfg, members, margins, task.ks_rho, compiled, executor if robust else None)
     if not robust and answers and not any(a.inside and a.certificate.converged for a in answers):
         inside = sorted((a for a in answers if a.inside), key=lambda a: a.score)
         left = max_iter - inside[0].iterations if inside else 0
@@ -207,7 +263,79 @@ def _tune(label: str, space: SearchSpace, cfg, members, margins: DesignMargins, 
     agree = 0
     if best is not None:
         agree = sum(1 for a in answers if a.inside and abs(a.score - best.score) <= AGREE_RTOL * best.score)
-    return TuneResult(label, ctrl, space, margins, best, answers, granted, agree, flags, time.perf_counter() - t0)
+    return TuneResult(label, ctrl, space, margins, best, answers, granted, agree, flags,
+                      busy + time.perf_counter() - t0)
+
+
+class PrintLog:
+    """Progress lines to stdout or stderr (``None``: quiet); picklable, so worker processes print too."""
+
+    def __init__(self, stream: str | None = "stdout"):
+        self.stream = stream
+
+    def __call__(self, msg: str) -> None:
+        if self.stream is not None:
+            print(msg, file=sys.stderr if self.stream == "stderr" else sys.stdout, flush=True)
+
+
+@dataclass(frozen=True)
+class RunJob:
+    """One independent run of ``tune``: its global phase and the local phase from its best point."""
+
+    label: str
+    space: SearchSpace
+    cfg: object
+    members: tuple
+    global_members: tuple
+    margins: DesignMargins
+    run: int
+    runs: int
+    seed: int
+    max_evals: int
+    max_iter: int
+    objective: str
+    compiled: bool
+    ks_rho: float
+    x0: object = None
+
+
+def _prebuild(job: RunJob) -> None:
+    """Build (or load) the kernels a run uses, in this process, before the runs fan out."""
+    DesignProblem(job.space, job.cfg, job.members, job.margins, job.ks_rho, job.compiled)._kernel
+    u = np.full(job.space.n, 0.5)
+    Evaluator(job.space, job.cfg, job.members[:2], job.margins, job.compiled)(u)
+
+
+def run_job(item, executor=None) -> tuple[GlobalRun, "Answer | None", float]:
+    """Executor task: (RunJob, log) -> (its global run, its refined answer or None if infeasible, the
+    seconds it took).
+    Seeded by (seed, run) only, so the numbers do not depend on the worker that runs it; BLAS is held
+    to one thread (``tune``)."""
+    from threadpoolctl import threadpool_limits
+
+    job, log = item
+    t0 = time.perf_counter()
+    say = log or (lambda msg: None)
+    ctrl, r, label = job.cfg.controller, job.run, job.label
+    robust = len(job.members) > 1
+    with threadpool_limits(limits=1):
+        def glog(gen, f):
+            say(f"[{label} {ctrl}] global run {r + 1}/{job.runs} generation {gen}: best fitness {f:.4f} mm")
+        if robust:
+            g = _robust_global(job.space, job.cfg, job.members, job.margins, r, job.seed, job.max_evals,
+                               job.compiled, executor, glog)
+        else:
+            ev = Evaluator(job.space, job.cfg, job.global_members, job.margins, job.compiled, executor)
+            g = global_run(ev, r, job.seed, job.max_evals, x0=job.x0, log=glog)
+        say(f"[{label} {ctrl}] global run {r + 1}/{job.runs}: {g.generations} generations, {g.evaluations} runs, "
+            f"best {g.best_fitness:.4f} mm ({'feasible' if g.feasible else 'infeasible'}), CMA-ES stop: {g.stop}")
+        if not g.feasible:
+            return g, None, time.perf_counter() - t0
+        problem = DesignProblem(job.space, job.cfg, job.members, job.margins, job.ks_rho, job.compiled,
+                                executor if robust else None)
+        a = _refine(problem, g, job.members, job.margins, job.max_iter, job.objective, job.compiled, executor,
+                    say, label)
+    return g, a, time.perf_counter() - t0
 
 
 GLOBAL_STRESS = 8
@@ -252,7 +380,7 @@ def _refine(problem, g: GlobalRun, members, margins, max_iter, objective, compil
     total = 0
     lr = None
     for rnd in range(MAX_ROUNDS):
-        lr = local_solve(problem, u, active, max_iter, kind)
+        lr = local_solve(problem, u, active, max_iter, kind, call_iter=ROBUST_CALL_ITER)
         total += lr.iterations
         u = lr.u
         gains = space.gains(u)
@@ -272,6 +400,7 @@ def _refine(problem, g: GlobalRun, members, margins, max_iter, objective, compil
             break
         active += new
     cert = lr.certificate
+    cert.iterations = total
     if not all(inside):
         cert.converged = False
         cert.reason = "infeasible: a member of the check set leaves the margins"
