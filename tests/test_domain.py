@@ -282,7 +282,10 @@ def test_domain_margins_of_a_run_that_stops_and_of_one_that_stays_inside():
     assert r.status == "invalid"
     m = r.domain_margins()
     assert 0 < m["stroke_margin_m"] <= abs(r.v[-1]) * r.scenario.Ts * 1.5
-    assert m["min_chamber_volume_m3"] == pytest.approx(r.scenario.params.A1 * m["stroke_margin_m"], rel=1e-9)
+    par = r.scenario.params  # Eq. 4: V1 = V0 + A1 y, V2 = V0 - A1 y at every valid sample
+    v_min = min(np.min(par.V0 + par.A1 * r.y), np.min(par.V0 - par.A1 * r.y))
+    assert m["min_chamber_volume_m3"] == pytest.approx(v_min, rel=1e-9)
+    assert 0 < m["min_chamber_volume_m3"] < 1.5 * par.A1 * abs(r.v[-1]) * r.scenario.Ts
     ok = simulate("paper", "pd", integrator="rk")
     assert ok.status == "ok" and ok.domain_margins()["pressure_margin_pa"] > 0
     d = ok.as_dict()
