@@ -1,10 +1,11 @@
 """Global phase: seeded screening of the box, then CMA-ES (``cma``) by ask/tell over batches.
 
 Each independent run r (seed derived from the user's seed and r, never from a worker) draws
-``screen`` points (at most half the run's budget) uniformly in the unit box (``tuning.space``), evaluates them in one batch through
-the fast path (``ehss_sym.batch``), starts CMA-ES at the best of them with sigma0 = 0.2 of the box,
-and asks for populations that the same batch path evaluates; when CMA-ES stops before the budget
-is spent it restarts from the next-best screened point with twice the population (IPOP-CMA-ES). The fitness of a gain set is its
+``screen`` points (at most half the run's budget) uniformly in the unit box (``tuning.space``),
+evaluates them in one batch through the fast path (``ehss_sym.batch``), starts CMA-ES at the best
+of them with an initial step of ``SIGMA0_BY_CONTROLLER`` (a fraction of the box), and asks for
+populations that the same batch path evaluates; when CMA-ES stops before the budget is spent it
+restarts from the next-best screened point with twice the population (IPOP-CMA-ES). The fitness of a gain set is its
 exact MAE [mm] when the run finished inside the margins (SPEC 2's domain plus
 ``ehss_sym.margins``); a run that finished outside them costs PENALTY_MM plus the normalised
 violation, a run that stopped early (chamber volume reached zero, non-finite state) costs
@@ -34,10 +35,20 @@ PENALTY_MM = 1e4
 SCREEN = 1024
 """Uniform draws screened per independent run before CMA-ES starts."""
 SIGMA0 = 0.3
+"""CMA-ES initial step, as a fraction of the unit box (PD, and the robust global phase)."""
+SIGMA0_BY_CONTROLLER = {"pd": 0.3, "adrc": 0.05}
+"""Initial step of the nominal global runs per controller. Measured on the paper scenario (4000 runs
+per global run, seeds 0..7 except where noted, best exact MAE in mm):
+- ADRC, sigma0 0.3: 111.1, 206.9, 126.9, 167.7 (seeds 0-3);
+- 0.15: 178.5, 157.8, 103.7, 119.2 (seeds 0-3); 0.10: 127.5, 103.6, 115.1, 107.0, 114.2, 117.5, 119.1, 114.7;
+- 0.07: 120.6, 115.1, 119.4, 126.8 (seeds 0-3);
+- 0.05: 104.5, 118.1, 103.5, 106.2, 112.2, 114.7, 121.7, 106.8.
+Most of the ADRC box is unstable, and the good basins are narrow: a wide first step throws CMA-ES's
+covariance at the unstable volume. PD (2 gains) keeps 0.3, with which all its runs agree. The robust
+global phase keeps 0.3: it was not measured with the smaller step."""
 STALL_GENERATIONS = 30
 STALL_RTOL = 1e-3
 """A CMA-ES run whose best has not improved by 0.1 % in 30 generations is restarted (IPOP)."""
-"""CMA-ES initial step, as a fraction of the unit box."""
 
 
 def violation(res, k: int, members_params, margins: DesignMargins) -> float:
@@ -131,8 +142,9 @@ def screening_points(space: SearchSpace, rng: np.random.Generator, count: int) -
 
 
 def global_run(ev: Evaluator, run: int, seed: int, max_evals: int, x0=None, log=None,
-               screen: int = SCREEN) -> GlobalRun:
-    """One screening + CMA-ES run (module docstring); ``x0`` (unit box) joins the screened points."""
+               screen: int = SCREEN, sigma0: float = SIGMA0) -> GlobalRun:
+    """One screening + CMA-ES run (module docstring); ``x0`` (unit box) joins the screened points;
+    ``sigma0``: CMA-ES's initial step (fraction of the unit box)."""
     import cma
 
     s = run_seed(seed, run)
@@ -153,7 +165,7 @@ def global_run(ev: Evaluator, run: int, seed: int, max_evals: int, x0=None, log=
                 "maxfevals": max_evals - evals, "tolfun": 1e-7, "tolx": 1e-6}
         if popsize is not None:
             opts["popsize"] = popsize
-        es = cma.CMAEvolutionStrategy(x_start, SIGMA0, opts)
+        es = cma.CMAEvolutionStrategy(x_start, sigma0, opts)
         popsize = es.popsize
         run_best, since = math.inf, 0
         while not es.stop():

@@ -33,7 +33,8 @@ from ehss_sym.gains import gains_dict, gains_from_vector
 from ehss_sym.margins import DesignMargins
 from ehss_sym.simulation import simulate
 
-from .globalsearch import PENALTY_MM, Evaluator, GlobalRun, fitness_of, global_run, violation
+from .globalsearch import (PENALTY_MM, SIGMA0, SIGMA0_BY_CONTROLLER, Evaluator, GlobalRun, fitness_of,
+                           global_run, violation)
 from .local import Certificate, local_solve
 from .problem import KS_RHO, DesignProblem
 from .space import SearchSpace
@@ -326,7 +327,8 @@ def run_job(item, executor=None) -> tuple[GlobalRun, "Answer | None", float]:
                                job.compiled, executor, glog)
         else:
             ev = Evaluator(job.space, job.cfg, job.global_members, job.margins, job.compiled, executor)
-            g = global_run(ev, r, job.seed, job.max_evals, x0=job.x0, log=glog)
+            g = global_run(ev, r, job.seed, job.max_evals, x0=job.x0, log=glog,
+                           sigma0=SIGMA0_BY_CONTROLLER.get(ctrl, SIGMA0))
         say(f"[{label} {ctrl}] global run {r + 1}/{job.runs}: {g.generations} generations, {g.evaluations} runs, "
             f"best {g.best_fitness:.4f} mm ({'feasible' if g.feasible else 'infeasible'}), CMA-ES stop: {g.stop}")
         if not g.feasible:
