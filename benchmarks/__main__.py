@@ -338,10 +338,10 @@ def compile_times(sc, out: dict, log) -> None:
         "its C text to hash it)")
 
 
-def tune_wall(out: dict, log) -> None:
+def tune_wall(out: dict, log, warm: bool = True) -> None:
     with tempfile.TemporaryDirectory(prefix="ehss_bench_tune_") as d:
         env = dict(os.environ, **{fastpath.CACHE_ENV: os.path.join(d, "cache"), "MPLBACKEND": "Agg"})
-        for label in ("cold", "warm"):
+        for label in ("cold", "warm") if warm else ("cold",):
             res = os.path.join(d, label)
             os.mkdir(res)
             t0 = time.perf_counter()
@@ -500,7 +500,7 @@ def build_parser():
     from ehss_sym.io import OneLineArgumentParser
 
     p = OneLineArgumentParser(prog="benchmarks", usage="python -m benchmarks [--out DIR] [--repeat N] "
-                              "[--scipy-repeat N] [--gains FILE] [--no-tune] [--no-dask]", description=__doc__.splitlines()[0],
+                              "[--scipy-repeat N] [--gains FILE] [--no-tune] [--no-tune-warm] [--no-dask]", description=__doc__.splitlines()[0],
                               allow_abbrev=False,
                               epilog="exit status: 0 done; 2 bad input (one line, checked before any work, nothing "
                                      "written); 1 internal failure; 130 interrupted (nothing written).")
@@ -513,6 +513,8 @@ def build_parser():
     p.add_argument("--gains", default="results/tuned_gains.json", metavar="FILE",
                    help="gain sets of the accuracy cases (default: results/tuned_gains.json)")
     p.add_argument("--no-tune", action="store_true", help="skip (e), the tuning command")
+    p.add_argument("--no-tune-warm", action="store_true",
+                   help="time the tuning command with a cold kernel cache only (no second, warm run)")
     p.add_argument("--no-dask", action="store_true", help="skip the Dask LocalCluster figures")
     p.add_argument("--dask-runs", type=int_in(1, 10**7), default=10000, metavar="N",
                    help="runs of the Dask-vs-pool batch (default 10000)")
@@ -564,7 +566,7 @@ def measure(args) -> dict:
         dask_throughput(sc, setting, fig, log, args.dask_runs)
     compile_times(sc, fig, log)
     if not args.no_tune:
-        tune_wall(fig, log)
+        tune_wall(fig, log, warm=not args.no_tune_warm)
     for row in table.values():
         row["rel_diff"] = {k: (v if math.isfinite(v) else None) for k, v in row["rel_diff"].items()}
         v = row["cvodes_1e-10_rel_diff"]
