@@ -135,4 +135,16 @@ def progress(iterable_or_total, desc: str = "", quiet: bool = False, stream=None
     return PlainProgress(iterable, total, desc, stream)
 
 
-__all__ = ["NoProgress", "PlainProgress", "progress"]
+__all__ = ["NoProgress", "PlainProgress", "PrintLog", "progress"]
+
+
+class PrintLog:
+    """A command's log lines to stdout or stderr (``None``: quiet, as with ``--quiet``); picklable, so
+    worker processes print too."""
+
+    def __init__(self, stream: str | None = "stdout"):
+        self.stream = stream
+
+    def __call__(self, msg: str) -> None:
+        if self.stream is not None:
+            print(msg, file=sys.stderr if self.stream == "stderr" else sys.stdout, flush=True)

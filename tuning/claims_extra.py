@@ -28,6 +28,7 @@ from ehss_sym.errors import InputError
 from ehss_sym.gains import make_gains
 from ehss_sym.io import OneLineArgumentParser, json_text, run_guarded, write_atomic
 from ehss_sym.plant import disturbance, parameter_vector
+from ehss_sym.progress import PrintLog
 from ehss_sym.scenario import preset, with_overrides
 from ehss_sym.simulation import simulate
 
@@ -256,9 +257,7 @@ def main(argv: list[str] | None = None) -> int:
     if args is None:
         return status
 
-    def log(msg: str) -> None:
-        if not args.quiet:
-            print(msg, flush=True)
+    log = PrintLog(None if args.quiet else "stdout")
 
     def body() -> None:
         if not os.path.isdir(args.out):

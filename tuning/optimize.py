@@ -38,6 +38,7 @@ from ehss_sym.gains import CONTROLLERS, GAIN_NAMES, default_gains, gains_dict, g
 from ehss_sym.io import OneLineArgumentParser, check_output_set, json_text, run_guarded
 from ehss_sym.linearize import loop_spectral_radius
 from ehss_sym.margins import DesignMargins
+from ehss_sym.progress import PrintLog
 from ehss_sym.scenario import PRESETS, Scenario, load_scenario
 from ehss_sym.simulation import loop_config, simulate
 
@@ -46,7 +47,7 @@ from .objective import EPS_M
 from .problem import KS_RHO
 from .space import SearchSpace, parse_bounds
 from .tables import TABLE_FILES, attach_limit_ratios, markdown_text, write_tables
-from .tuner import PrintLog, TuneTask, tune_many
+from .tuner import TuneTask, tune_many
 
 PROG = "optimize"
 SETS = ("tuned", "tuned_b0", "robust")

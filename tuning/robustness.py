@@ -54,6 +54,7 @@ from ehss_sym.fastpath import structural_scenario
 from ehss_sym.gains import CONTROLLERS, gains_dict, gains_vector, make_gains
 from ehss_sym.margins import DesignMargins
 from ehss_sym.overrides import apply_overrides, parse_overrides
+from ehss_sym.progress import PrintLog
 from ehss_sym.scenario import PRESETS, Scenario, load_scenario
 from ehss_sym.simulation import loop_config
 
@@ -524,9 +525,7 @@ def main(argv: list[str] | None = None) -> int:
     if args is None:
         return status
 
-    def log(msg: str) -> None:
-        if not args.quiet:
-            print(msg, flush=True)
+    log = PrintLog(None if args.quiet else "stdout")
 
     def body() -> None:
         prep = prepare(args)

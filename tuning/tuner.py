@@ -22,7 +22,6 @@ of the check set does (then the worst case over the check set is the one the sol
 """
 from __future__ import annotations
 
-import sys
 import time
 from dataclasses import dataclass, field
 
@@ -31,6 +30,7 @@ import numpy as np
 from ehss_sym.batch import batch_metrics
 from ehss_sym.gains import gains_dict, gains_from_vector
 from ehss_sym.margins import DesignMargins
+from ehss_sym.progress import PrintLog
 from ehss_sym.simulation import simulate
 
 from .globalsearch import (PENALTY_MM, SIGMA0, SIGMA0_BY_CONTROLLER, Evaluator, GlobalRun, fitness_of,
@@ -266,17 +266,6 @@ def _finish(task: TuneTask, outs, executor, say) -> TuneResult:
         agree = sum(1 for a in answers if a.inside and abs(a.score - best.score) <= AGREE_RTOL * best.score)
     return TuneResult(label, ctrl, space, margins, best, answers, granted, agree, flags,
                       busy + time.perf_counter() - t0)
-
-
-class PrintLog:
-    """Progress lines to stdout or stderr (``None``: quiet); picklable, so worker processes print too."""
-
-    def __init__(self, stream: str | None = "stdout"):
-        self.stream = stream
-
-    def __call__(self, msg: str) -> None:
-        if self.stream is not None:
-            print(msg, file=sys.stderr if self.stream == "stderr" else sys.stdout, flush=True)
 
 
 @dataclass(frozen=True)

@@ -34,6 +34,7 @@ from ehss_sym.gains import ADRCGains, PDGains, gains_dict, make_gains
 from ehss_sym.gains import CONTROLLERS
 from ehss_sym.io import OneLineArgumentParser, Terminated, check_output_set, json_text, run_guarded, write_output_set
 from ehss_sym.linearize import loop_spectral_radius
+from ehss_sym.progress import PrintLog
 from ehss_sym.scenario import preset
 from ehss_sym.simulation import simulate
 
@@ -536,9 +537,7 @@ def main(argv: list[str] | None = None) -> int:
     if args is None:
         return status
 
-    def log(msg: str) -> None:
-        if not args.quiet:
-            print(msg, flush=True)
+    log = PrintLog(None if args.quiet else "stdout")
 
     def body() -> None:
         if args.out is None:
