@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 from dataclasses import astuple, dataclass, fields, is_dataclass, replace
 
-from .errors import InputError
+from .errors import InputError, assignments
 
 
 ZERO_ALLOWED: dict[str, tuple[str, ...]] = {"PDGains": ("Kd",)}
@@ -125,13 +125,8 @@ def parse_gains(controller: str, text: str | None):
     """Parse ``NAME=VALUE,NAME=VALUE`` into gains of ``controller`` (others at the paper's)."""
     check_controller(controller)
     values: dict[str, float] = {}
-    for item in (text or "").split(","):
-        item = item.strip()
-        if not item:
-            continue
-        name, sep, raw = item.partition("=")
-        name = name.strip()
-        if not sep:
+    for item, name, raw in assignments(text):
+        if raw is None:
             raise InputError(f"gain {item!r} is not NAME=VALUE (allowed names: {', '.join(GAIN_NAMES[controller])})")
         try:
             value = float(raw)

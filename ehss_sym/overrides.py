@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 
-from .errors import InputError
+from .errors import InputError, assignments
 from .parameters import PARAMETER_NAMES
 from .scenario import SCENARIO_KEYS, Scenario, with_overrides
 
@@ -51,13 +51,8 @@ def parse_overrides(text: str | None) -> dict[str, float]:
     is not a finite number (NaN and inf included), an item without ``=`` or a name given twice.
     """
     values: dict[str, float] = {}
-    for item in (text or "").split(","):
-        item = item.strip()
-        if not item:
-            continue
-        name, sep, raw = item.partition("=")
-        name = name.strip()
-        if not sep or not name:
+    for item, name, raw in assignments(text):
+        if raw is None or not name:
             raise InputError(f"--set: {item!r} is not NAME=VALUE (allowed names: {_allowed()})")
         check_override_name(name)
         try:

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ehss_sym.errors import InputError
+from ehss_sym.errors import InputError, assignments
 from ehss_sym.gains import GAIN_NAMES
 
 DEFAULT_BOUNDS: dict[str, dict[str, tuple[float, float]]] = {
@@ -34,13 +34,8 @@ def parse_bounds(text: str | None, controllers) -> dict[str, dict[str, tuple[flo
     if not text:
         return out
     allowed = sorted({n for c in controllers for n in GAIN_NAMES[c]})
-    for item in text.split(","):
-        item = item.strip()
-        if not item:
-            continue
-        name, sep, rng = item.partition("=")
-        name = name.strip()
-        if not sep or name not in allowed:
+    for item, name, rng in assignments(text):
+        if rng is None or name not in allowed:
             raise InputError(f"--bounds: {item!r} is not NAME=LO:HI with NAME one of {', '.join(allowed)}")
         lo_s, sep2, hi_s = rng.partition(":")
         try:
