@@ -32,13 +32,17 @@ class _Space:
 class QuadraticProblem:
     """J_m(u) = 100 + 50 |u - a_m|^2, constraint u_0 + u_1 <= b (written as (u0 + u1 - b) <= 0)."""
 
-    def __init__(self, centres, b):
+    def __init__(self, centres, b, always_derivatives=False):
         self.centres = [np.asarray(a, float) for a in centres]
         self.b = b
         self.space = _Space(len(self.centres[0]), tuple(f"x{k}" for k in range(len(self.centres[0]))))
         self.active_rows = np.array([0])
+        self.always = always_derivatives
+        self.calls = {True: 0, False: 0}
 
-    def member_values(self, u, which=None):
+    def member_values(self, u, which=None, derivatives=True):
+        derivatives = derivatives or self.always
+        self.calls[derivatives] += 1
         which = range(len(self.centres)) if which is None else which
         u = np.asarray(u, float)
         J, dJ, c, dc = [], [], [], []
@@ -51,7 +55,8 @@ class QuadraticProblem:
             g[0, :2] = 1.0
             dc.append(g)
         n = len(J)
-        return Values(np.array(J), np.array(dJ), np.array(c), np.array(dc), np.zeros((n, 8)), np.zeros((n, 8)))
+        d = (np.array(dJ), np.array(dc)) if derivatives else (None, None)
+        return Values(np.array(J), d[0], np.array(c), d[1], np.zeros((n, 8)), np.zeros((n, 8)))
 
     def ks_gap(self, values):
         return 0.0
@@ -96,6 +101,21 @@ def test_worst_case_epigraph_of_two_bowls_meets_in_the_middle():
     np.testing.assert_allclose(res.u, [0.5, 0.5], atol=1e-5)
     assert res.certificate.converged, res.certificate
     np.testing.assert_allclose(res.values.J, [104.5, 104.5], rtol=1e-8)
+
+
+def test_derivatives_are_computed_only_where_slsqp_asks_and_change_nothing():
+    """The memo evaluates trial points without derivatives: the iterates are those of a problem that always
+    computes them, and fewer derivative evaluations are made than points visited."""
+    lazy, eager = QuadraticProblem([(0.2, 0.5), (0.8, 0.5)], 0.9), QuadraticProblem([(0.2, 0.5), (0.8, 0.5)], 0.9, True)
+    a = local_solve(lazy, [0.3, 0.1], [0, 1], max_iter=200)
+    b = local_solve(eager, [0.3, 0.1], [0, 1], max_iter=200)
+    assert a.certificate.converged and b.certificate.converged
+    np.testing.assert_array_equal(a.u, b.u)
+    assert a.iterations == b.iterations
+    assert lazy.calls[False] > 0 and eager.calls[False] == 0
+    # every new point is evaluated without derivatives; derivatives only where asked (and by the certificates)
+    assert lazy.calls[False] == a.evaluations
+    assert lazy.calls[True] < lazy.calls[False]
 
 
 class _Rastrigin:

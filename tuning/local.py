@@ -80,24 +80,35 @@ class Certificate:
 
 
 class _Memo:
-    """Values of the active members at the last u (SLSQP asks for f, g, and their derivatives apart)."""
+    """Values of the active members at the last u (SLSQP asks for f, g, and their derivatives apart).
+
+    A new u is evaluated without derivatives; they are computed at that u only when SLSQP asks for
+    them. Measured on the paper scenario: ADRC's line search tries about 3.9 points per iteration and
+    asks for derivatives at one of them (341 points, 88 gradients in 100 iterations; PD 51 and 24 in 25),
+    and the values alone cost about a third of values with derivatives."""
 
     def __init__(self, problem: DesignProblem, members):
         self.problem, self.members = problem, list(members)
-        self.key, self.val, self.count, self.finite = None, None, 0, True
+        self.key, self.val, self.count, self.gradients, self.finite = None, None, 0, 0, True
 
-    def __call__(self, u) -> Values:
+    def __call__(self, u, derivatives: bool = False) -> Values:
         key = tuple(np.asarray(u, float))
         if key != self.key:
             self.count += 1
-            v = self.problem.member_values(np.asarray(u, float), self.members)
-            self.finite = v.finite
-            if not v.finite:
-                nm, nc, n = len(self.members), len(self.problem.active_rows), len(u)
-                v = Values(np.full(nm, 1e6), np.zeros((nm, n)), np.full((nm, nc), 10.0), np.zeros((nm, nc, n)),
-                           v.qmax, v.ks)
-            self.key, self.val = key, v
+            self.key, self.val = key, self._evaluate(u, derivatives)
+        elif derivatives and self.val.dJ is None:
+            self.val = self._evaluate(u, True)
         return self.val
+
+    def _evaluate(self, u, derivatives: bool) -> Values:
+        v = self.problem.member_values(np.asarray(u, float), self.members, derivatives)
+        self.gradients += derivatives
+        self.finite = v.finite
+        if not v.finite:  # stand-in values (derivatives zero) that SLSQP steps back from
+            nm, nc, n = len(self.members), len(self.problem.active_rows), len(u)
+            v = Values(np.full(nm, 1e6), np.zeros((nm, n)), np.full((nm, nc), 10.0), np.zeros((nm, nc, n)),
+                       v.qmax, v.ks)
+        return v
 
 
 def _split(x, n):
@@ -118,7 +129,7 @@ def _problem_funcs(memo: _Memo, n: int, kind: str):
             g = np.zeros(n + 1)
             g[n] = 1.0
             return g
-        return np.mean(memo(u).dJ, axis=0)
+        return np.mean(memo(u, derivatives=True).dJ, axis=0)
 
     def cons(x):  # SLSQP: >= 0
         u, t = _split(x, n)
@@ -130,7 +141,7 @@ def _problem_funcs(memo: _Memo, n: int, kind: str):
 
     def dcons(x):
         u, t = _split(x, n)
-        v = memo(u)
+        v = memo(u, derivatives=True)
         rows = -v.dc.reshape(-1, n)
         if epigraph:
             rows = np.hstack([rows, np.zeros((len(rows), 1))])

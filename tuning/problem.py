@@ -55,19 +55,20 @@ def bounds_of(member: Scenario, margins: DesignMargins) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Values:
-    """Per member: J [mm], dJ/du, c (normalised, <= 0 feasible), dc/du, hard maxima of the quantities."""
+    """Per member: J [mm], dJ/du, c (normalised, <= 0 feasible), dc/du, hard maxima of the quantities.
+
+    dJ and dc are None for values computed without derivatives (``member_values(..., derivatives=False)``)."""
 
     J: np.ndarray
-    dJ: np.ndarray
+    dJ: np.ndarray | None
     c: np.ndarray
-    dc: np.ndarray
+    dc: np.ndarray | None
     qmax: np.ndarray
     ks: np.ndarray
 
     @property
     def finite(self) -> bool:
-        return bool(np.all(np.isfinite(self.J)) and np.all(np.isfinite(self.dJ)) and np.all(np.isfinite(self.c))
-                    and np.all(np.isfinite(self.dc)))
+        return bool(all(np.all(np.isfinite(a)) for a in (self.J, self.dJ, self.c, self.dc) if a is not None))
 
 
 @dataclass(frozen=True)
@@ -90,23 +91,27 @@ class DesignProblem:
         """Indices of the constrained quantities (the current rows only with a current limit)."""
         return np.array([k for k in range(8) if k < 6 or self.margins.current_limit is not None])
 
-    @cached_property
-    def _spec(self) -> KernelSpec:
+    def _spec(self, derivatives: bool) -> KernelSpec:
+        """The objective kernel with sensitivities in the free gains, or without any (values only)."""
         names = GAIN_NAMES[self.cfg.controller]
-        sens = tuple(names.index(n) for n in self.space.free)
+        sens = tuple(names.index(n) for n in self.space.free) if derivatives else ()
         return KernelSpec(self.members[0], self.cfg, "objective", sens, param_input=True, ks_rho=self.ks_rho)
 
-    @cached_property
-    def _kernel(self):
-        return kernel(self._spec, self.compiled)
+    def _kernel(self, derivatives: bool):
+        return kernel(self._spec(derivatives), self.compiled)
 
-    def _outputs(self, g, which) -> list[dict]:
+    def build(self) -> None:
+        """Build (or load) both kernels in this process, so that worker processes find them in the disk cache."""
+        self._kernel(True), self._kernel(False)
+
+    def _outputs(self, g, which, derivatives: bool) -> list[dict]:
         """Kernel outputs for the members ``which`` (in order), in worker processes when there are several."""
-        ex = self.executor
+        ex, spec = self.executor, self._spec(derivatives)
         if ex is not None and getattr(ex, "workers", 1) > 1 and len(which) > 1:
-            self._kernel  # build (or load) once here: the workers find it in the disk cache
-            return ex.map(_member_outputs, [(self._spec, self.compiled, g, self._params[m]) for m in which])
-        return [_member_outputs((self._spec, self.compiled, g, self._params[m]), self._kernel) for m in which]
+            self._kernel(derivatives)  # build (or load) once here: the workers find it in the disk cache
+            return ex.map(_member_outputs, [(spec, self.compiled, g, self._params[m]) for m in which])
+        f = self._kernel(derivatives)
+        return [_member_outputs((spec, self.compiled, g, self._params[m]), f) for m in which]
 
     @cached_property
     def _params(self) -> list[np.ndarray]:
@@ -116,28 +121,33 @@ class DesignProblem:
     def _bounds(self) -> list[np.ndarray]:
         return [bounds_of(m, self.margins) for m in self.members]
 
-    def member_values(self, u, which=None) -> Values:
-        """Values at u for the members ``which`` (indices; default all)."""
+    def member_values(self, u, which=None, derivatives: bool = True) -> Values:
+        """Values at u for the members ``which`` (indices; default all), with dJ/du and dc/du or without.
+
+        Without derivatives the kernel has no sensitivities: the same discretisation at about a third of
+        the cost (``results/benchmarks.md``: MAE, KS and gradient over a forward run), which is what the
+        SLSQP line search needs at its trial points."""
         which = range(len(self.members)) if which is None else which
         g = np.asarray(self.space.gains(u), float)
         names = GAIN_NAMES[self.cfg.controller]
         dg_du = np.array([g[names.index(n)] for n in self.space.free]) * self.space.log_span
         rows = self.active_rows
         J, dJ, c, dc, qmax, ks = [], [], [], [], [], []
-        for m, out in zip(which, self._outputs(g, list(which))):
+        for m, out in zip(which, self._outputs(g, list(which), derivatives)):
             # a trial point where the loop blows up gives inf/NaN here: Values.finite says so, no warning
             with np.errstate(over="ignore", invalid="ignore"):
                 k = np.array(out["ks"]).ravel()
-                dk = np.array(out["dks"]).reshape(8, -1) * dg_du
                 b = self._bounds[m]
                 scale = np.where(np.arange(8) >= 6, np.where(np.isfinite(b), b, 1.0), 1.0)
                 J.append(float(np.asarray(out["J"]).ravel()[0]))
-                dJ.append(np.array(out["dJ"]).ravel() * dg_du)
                 c.append(((k - b) / scale)[rows])
-                dc.append((dk / scale[:, None])[rows])
                 qmax.append(np.array(out["qmax"]).ravel())
                 ks.append(k)
-        return Values(np.array(J), np.array(dJ), np.array(c), np.array(dc), np.array(qmax), np.array(ks))
+                if derivatives:
+                    dJ.append(np.array(out["dJ"]).ravel() * dg_du)
+                    dc.append((np.array(out["dks"]).reshape(8, -1) * dg_du / scale[:, None])[rows])
+        d = (np.array(dJ), np.array(dc)) if derivatives else (None, None)
+        return Values(np.array(J), d[0], np.array(c), d[1], np.array(qmax), np.array(ks))
 
     def ks_gap(self, values: Values) -> float:
         """Largest KS over-estimate (KS - hard max) over members and constrained quantities."""
@@ -146,8 +156,9 @@ class DesignProblem:
 
 
 def _member_outputs(item, f=None) -> dict:
-    """Worker task: (spec, compiled, g, p) -> the kernel's J, dJ, ks, dks, qmax as numpy arrays."""
+    """Worker task: (spec, compiled, g, p) -> the kernel's J, ks, qmax (and dJ, dks with sensitivities)
+    as numpy arrays."""
     spec, compiled, g, p = item
     f = f if f is not None else kernel(spec, compiled)
     out = f(g=g, p=p)
-    return {k: np.array(out[k]) for k in ("J", "dJ", "ks", "dks", "qmax")}
+    return {k: np.array(out[k]) for k in ("J", "dJ", "ks", "dks", "qmax") if k in out}

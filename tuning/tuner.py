@@ -291,7 +291,7 @@ class RunJob:
 
 def _prebuild(job: RunJob) -> None:
     """Build (or load) the kernels a run uses, in this process, before the runs fan out."""
-    DesignProblem(job.space, job.cfg, job.members, job.margins, job.ks_rho, job.compiled)._kernel
+    DesignProblem(job.space, job.cfg, job.members, job.margins, job.ks_rho, job.compiled).build()
     u = np.full(job.space.n, 0.5)
     Evaluator(job.space, job.cfg, job.members[:2], job.margins, job.compiled)(u)
 
