@@ -422,6 +422,7 @@ def write_output_set(out_dir: str | os.PathLike, files: dict[str, str | bytes], 
                 os.fsync(fh.fileno())
             os.chmod(tmp, _new_file_mode(target))
             staged.append((tmp, target))
+        reraise_interrupt()  # a Ctrl-C/SIGTERM that a CasADi call swallowed: nothing is replaced
         with output_lock(out, wait_s) if lock else contextlib.nullcontext():
             with deferred_signals():
                 check_output_set(out, payloads)  # nothing became a special file meanwhile
@@ -514,25 +515,57 @@ class Terminated(KeyboardInterrupt):
     """SIGTERM, raised where a command would see Ctrl-C (exit 130, nothing half-written)."""
 
 
+_RAISED: list = []
+"""The interrupt the handlers of :func:`terminate_as_interrupt` raised last (until it is reported)."""
+
+
+def _raise(exc: KeyboardInterrupt):
+    _RAISED[:] = [exc]
+    raise exc
+
+
 def _raise_terminated(signum, frame):
-    raise Terminated("terminated (SIGTERM)")
+    _raise(Terminated("terminated (SIGTERM)"))
+
+
+def _raise_interrupt(signum, frame):
+    _raise(KeyboardInterrupt())
+
+
+def reraise_interrupt() -> None:
+    """Raise again the Ctrl-C or SIGTERM this command received, if any.
+
+    CasADi checks for signals inside its calls (CVODES's linear-solver setup, for one) and turns the
+    KeyboardInterrupt into its own failure: CVODES returns CV_LSETUP_FAIL, the caller gets a
+    RuntimeError. Code that takes a RuntimeError for an integrator failure calls this first, and so
+    does the commit of a command's outputs: an interrupted run stops (exit 130) and writes nothing,
+    instead of reporting a 'diverged' run or finishing as if nothing had happened.
+    """
+    if _RAISED:
+        raise _RAISED.pop()
 
 
 @contextlib.contextmanager
 def terminate_as_interrupt():
-    """While the body runs, SIGTERM raises :class:`Terminated` (a KeyboardInterrupt) like SIGINT.
+    """While the body runs, SIGTERM raises :class:`Terminated` (a KeyboardInterrupt) like SIGINT,
+    and both are remembered for :func:`reraise_interrupt`.
 
-    Main thread only; the previous handler is restored afterwards.
+    Main thread only; the previous handlers are restored afterwards. A SIGINT that is ignored (a
+    background job, a worker process) stays ignored.
     """
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    old = signal.getsignal(signal.SIGTERM)
+    _RAISED.clear()
+    old = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
     signal.signal(signal.SIGTERM, _raise_terminated)
+    if old[signal.SIGINT] is signal.default_int_handler:
+        signal.signal(signal.SIGINT, _raise_interrupt)
     try:
         yield
     finally:
-        signal.signal(signal.SIGTERM, signal.SIG_DFL if old is None else old)
+        for s, handler in old.items():
+            signal.signal(s, signal.SIG_DFL if handler is None else handler)
 
 
 def ignore_interrupts() -> None:
@@ -631,10 +664,12 @@ def run_guarded(prog: str, body, debug: bool = False, interrupted: str = "interr
     try:
         with terminate_as_interrupt():
             body()
+            reraise_interrupt()
     except InputError as exc:
         print(f"{prog}: error: {one_line(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as exc:
+        _RAISED.clear()
         run_interrupt_cleanups()
         print(f"{prog}: error: {interrupt_message(exc, interrupted)}", file=sys.stderr)
         return 130

@@ -14,7 +14,7 @@ from .controllers import initial_controller_state
 from .domain import DomainReport, check_domain
 from .errors import InputError
 from .gains import check_controller, coerce_gains, gains_dict, gains_vector
-from .io import captured_output
+from .io import captured_output, reraise_interrupt
 from .integrators import DEFAULT_ATOL, DEFAULT_RTOL, DEFAULT_SUBSTEPS, SIMULATE_INTEGRATOR
 from .metrics import Metrics, compute_metrics
 from .plant import parameter_vector
@@ -277,7 +277,7 @@ def _run_loop(cfg: LoopConfig, X0, g, p):
         X, i = closed_loop(cfg)(X0, g, p)
         return np.vstack([np.asarray(X0, float), np.array(X).T]), np.array(i).ravel(), None
     except RuntimeError:
-        pass
+        reraise_interrupt()  # CVODES's failure may be the user's Ctrl-C/SIGTERM
     sample = loop_sample(cfg)
     tk = sample_times(cfg)
     rows, cur = [np.asarray(X0, float)], []
@@ -285,6 +285,7 @@ def _run_loop(cfg: LoopConfig, X0, g, p):
         try:
             Xn, ik = sample(rows[-1], tk[k], g, p)
         except RuntimeError as exc:
+            reraise_interrupt()
             reason = next((ln.strip() for ln in str(exc).splitlines() if "CV_" in ln or "failed" in ln),
                           str(exc).splitlines()[0] if str(exc) else "unknown")
             return np.vstack(rows), np.array(cur), (k, reason[:200])

@@ -677,16 +677,21 @@ def test_sigterm_is_handled_like_ctrl_c_in_run_guarded(capsys):
     assert signal.getsignal(signal.SIGTERM) == old
 
 
-def test_sigterm_during_simulate_exits_130_and_writes_nothing(tmp_path):
+@pytest.mark.parametrize("signum, message", [(signal.SIGTERM, "terminated (SIGTERM)"), (signal.SIGINT, "interrupted")])
+def test_a_signal_during_a_cvodes_run_exits_130_and_writes_nothing(tmp_path, signum, message):
+    """The signal arrives while CVODES integrates (a 150 s run takes about 10 s). CasADi checks for it
+    inside the integrator and turns it into CV_LSETUP_FAIL; that must not pass for a failed sample (the
+    run used to go on sample by sample, finish 'ok', write its JSON and exit 0)."""
     target = tmp_path / "r.json"
     proc = subprocess.Popen([sys.executable, "-m", "ehss_sym.simulate", "--controller", "pd", "--horizon", "150",
-                             "--json", str(target)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=env_for_subprocess(), cwd=tmp_path)
-    time.sleep(3)
-    proc.send_signal(signal.SIGTERM)
+                             "--integrator", "cvodes", "--json", str(target)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env_for_subprocess(), cwd=tmp_path,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # not ignored, as in a shell
+    time.sleep(4)
+    proc.send_signal(signum)
     out, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err  # was 143, no message
-    one_error_line(err, "simulate: error: terminated (SIGTERM)")
+    assert proc.returncode == 130, err  # was 0 (or 143 with no message)
+    one_error_line(err, f"simulate: error: {message}")
     assert list(tmp_path.iterdir()) == []
 
 

@@ -31,7 +31,7 @@ import numpy as np
 
 from ehss_sym.domain import DomainReport, check_domain
 from ehss_sym.integrators import DEFAULT_ATOL, DEFAULT_RTOL, make_step
-from ehss_sym.io import captured_output
+from ehss_sym.io import captured_output, reraise_interrupt
 from ehss_sym.margins import DesignMargins
 from ehss_sym.plant import (P_NAMES, STATE_NAMES, chamber_volumes, disturbance, friction_force, parameter_vector,
                             plant_ode, safe_sqrt, unpack)
@@ -203,12 +203,39 @@ def margin_violations(scenario: Scenario, margins: DesignMargins, X: np.ndarray,
     return out
 
 
+def _integrate_held(scenario: Scenario, cur: np.ndarray, integrator: str, substeps: int, rtol: float, atol: float):
+    """States at t_0..t_K under the held currents with ``make_step`` (cvodes or rk), and the failure
+    (sample, message) if the integrator failed at sample K (None otherwise)."""
+    N = scenario.n_samples
+    step = make_step(plant_ode(scenario.plant), integrator, scenario.Ts, substeps, rtol, atol, "plant_step")
+    p = np.array(parameter_vector(scenario))
+    t_all = np.arange(N + 1) * scenario.Ts
+    x0 = np.array(scenario.initial_state())
+    with captured_output():
+        try:
+            run = step.mapaccum("all_samples", N)
+            Xs = run(x0=x0, u=cur.reshape(1, -1), t0=t_all[:-1].reshape(1, -1), p=np.tile(p, (N, 1)).T)["xf"]
+            return np.vstack([x0, np.array(Xs).T]), None
+        except RuntimeError:
+            reraise_interrupt()  # CVODES's failure may be the user's Ctrl-C/SIGTERM
+            rows = [x0]
+            for k in range(N):
+                try:
+                    rows.append(np.array(step(rows[-1], cur[k], t_all[k], p)).ravel())
+                except RuntimeError as exc:
+                    reraise_interrupt()
+                    return np.vstack(rows), (k, (str(exc).splitlines() or ["integrator failure"])[0][:200])
+            return np.vstack(rows), None
+
+
 def simulate_open_loop(scenario: Scenario, current, margins: DesignMargins | None = None,
                        rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL, integrator: str = "cvodes",
-                       substeps: int = 8) -> OpenLoopRun:
+                       substeps: int = 8, substep_tol: float = 1e-8) -> OpenLoopRun:
     """Simulate the exact plant (``plant_ode``) under the held currents i_0..i_{N-1}.
 
-    ``integrator`` ``cvodes`` (default, at ``rtol``/``atol``) or ``rk`` (``substeps`` per sample).
+    ``integrator`` ``cvodes`` (default, at ``rtol``/``atol``), ``rk`` (``substeps`` per sample) or
+    ``adaptive`` (RK4 substeps chosen per sample by step doubling to ``substep_tol``, from ``substeps``:
+    the fast path's ``KernelSpec.substep_tol``, ``ehss_sym.adaptive.open_loop_states``).
     A failure of the integrator is located sample by sample and reported as ``diverged`` (R8).
     """
     margins = DesignMargins() if margins is None else margins
@@ -216,25 +243,13 @@ def simulate_open_loop(scenario: Scenario, current, margins: DesignMargins | Non
     N = scenario.n_samples
     if len(cur) != N:
         raise ValueError(f"need {N} currents for the scenario's horizon, got {len(cur)}")
-    step = make_step(plant_ode(scenario.plant), integrator, scenario.Ts, substeps, rtol, atol, "plant_step")
-    p = np.array(parameter_vector(scenario))
     t_all = np.arange(N + 1) * scenario.Ts
-    x0 = np.array(scenario.initial_state())
     failure = None
-    with captured_output():
-        try:
-            run = step.mapaccum("all_samples", N)
-            Xs = run(x0=x0, u=cur.reshape(1, -1), t0=t_all[:-1].reshape(1, -1), p=np.tile(p, (N, 1)).T)["xf"]
-            X = np.vstack([x0, np.array(Xs).T])
-        except RuntimeError:
-            rows = [x0]
-            for k in range(N):
-                try:
-                    rows.append(np.array(step(rows[-1], cur[k], t_all[k], p)).ravel())
-                except RuntimeError as exc:
-                    failure = (k, (str(exc).splitlines() or ["integrator failure"])[0][:200])
-                    break
-            X = np.vstack(rows)
+    if integrator == "adaptive":
+        from ehss_sym.adaptive import open_loop_states
+        X, _ = open_loop_states(scenario, cur, substep_tol, substeps)
+    else:
+        X, failure = _integrate_held(scenario, cur, integrator, substeps, rtol, atol)
     par = scenario.params
     stroke = par.stroke if scenario.has_chambers else math.inf
     dom = check_domain(t_all[: len(X)], X, STATE_NAMES, stroke, par.Pr, par.Ps, failure, scenario.Ts)
