@@ -1,7 +1,7 @@
 """``python -m benchmarks``: measure the fast path and write results/benchmarks.{json,md}.
 
 (0) accuracy first: every case of ``results/tuned_gains.json`` (paper, tuned, robust, tuned_b0 sets;
-    Table II runs up to its stop) is run with CVODES at rtol 1e-10 and with each fast setting (RK4
+    Table II runs up to its stop) and the optimal current of ``results/limit.json`` (open loop) is run with CVODES at rtol 1e-10 and with each fast setting (RK4
     with 1..128 steps per sample, and substeps chosen per sample by step doubling,
     ``ehss_sym.adaptive``); the *accurate* setting is the cheapest whose relative MAE difference is
     <= 1e-6 on every case. The ``*_accurate*`` figures are measured at it;
@@ -97,14 +97,49 @@ def cfg_of(sc, ctrl, substeps):
     return loop_config(sc, ctrl, "sampled", "rk", substeps, 1e-8, 1e-10)
 
 
-def load_cases(path: Path) -> list[tuple[str, str, list[float]]]:
-    """(name, controller, gains): the two timing sets, then every gain set of ``tuned_gains.json``."""
+OPEN_LOOP = "open loop"
+"""The 'controller' of a case that is a held current sequence (``tuning.limit``'s optimal current)."""
+
+
+def load_cases(path: Path, limit_path: Path | None = None, n_samples: int | None = None) -> list[tuple[str, str, list[float]]]:
+    """(name, controller, gains): the two timing sets, every gain set of ``tuned_gains.json``, then the
+    optimal current of each verified profile of ``limit.json`` (controller ``OPEN_LOOP``, 'gains' the
+    current) when it has ``n_samples`` samples."""
     cases = [("bench_pd", "pd", PD_GAINS), ("bench_adrc", "adrc", ADRC_GAINS)]
     if path.is_file():
         for gs in json.loads(path.read_text())["gain_sets"]:
             c = gs["controller"]
             cases.append((f"{c}_{gs['label']}", c, [float(gs["gains"][n]) for n in GAIN_NAMES[c]]))
+    if limit_path is not None and limit_path.is_file():
+        lim = json.loads(limit_path.read_text())
+        if lim.get("scenario") == "paper":
+            for name, prof in lim.get("profiles", {}).items():
+                cur = prof.get("current") or []
+                if prof.get("status") == "verified" and len(cur) == n_samples:
+                    cases.append((f"limit_{name}", OPEN_LOOP, [float(v) for v in cur]))
     return cases
+
+
+def open_loop_row(sc, current) -> dict:
+    """The accuracy row of an optimal current: CVODES, uniform RK4 and step doubling (from 1 substep, as
+    the closed-loop ``adaptive_TOL`` settings) on the same input, each up to where it leaves the domain."""
+    from tuning.ocp import simulate_open_loop
+
+    ref = simulate_open_loop(sc, current, rtol=REF_RTOL, atol=REF_RTOL)
+    c10 = simulate_open_loop(sc, current, rtol=1e-10, atol=1e-10)
+    n_ref = len(ref.t) - 1
+
+    def diff(run):
+        return _rel_diff(run.mae_mm, len(run.t) - 1, ref)
+
+    row = {"controller": OPEN_LOOP, "status": ref.domain.status, "cvodes_mae_mm": ref.mae_mm,
+           "valid_samples": n_ref, "rel_diff": {}, "cvodes_1e-10_rel_diff": diff(c10)}
+    for n in UNIFORM:
+        row["rel_diff"][setting_name(n, None)] = diff(simulate_open_loop(sc, current, integrator="rk", substeps=n))
+    for tol in ADAPTIVE:
+        run = simulate_open_loop(sc, current, integrator="adaptive", substeps=1, substep_tol=tol)
+        row["rel_diff"][setting_name(1, tol)] = diff(run)
+    return row
 
 
 def setting_name(substeps: int, tol: float | None) -> str:
@@ -112,16 +147,23 @@ def setting_name(substeps: int, tol: float | None) -> str:
 
 
 def _rel_diff(mae: float | None, n_valid: int, ref) -> float:
-    """|MAE / MAE_cvodes - 1| (inf if the run has no MAE or stops at another sample than CVODES)."""
-    if mae is None or ref.metrics.mae_mm is None or n_valid != len(ref.t) - 1:
+    """|MAE / MAE_cvodes - 1| (inf if the run has no MAE or stops at another sample than CVODES).
+    ``ref`` a closed-loop ``simulate`` result or an open-loop run (``tuning.ocp.OpenLoopRun``)."""
+    ref_mae = ref.mae_mm if hasattr(ref, "mae_mm") else ref.metrics.mae_mm
+    if mae is None or ref_mae is None or n_valid != len(ref.t) - 1:
         return math.inf
-    return abs(mae / ref.metrics.mae_mm - 1)
+    return abs(mae / ref_mae - 1)
 
 
 def accuracy(sc, cases, log) -> dict:
     """Relative MAE difference to CVODES (``REF_RTOL``) of every case at every setting."""
     table = {}
     for name, ctrl, g in cases:
+        if ctrl == OPEN_LOOP:
+            table[name] = row = open_loop_row(sc, g)
+            log(f"accuracy {name} ({row['status']}, open loop): "
+                + ", ".join(f"{k} {v:.1e}" for k, v in row["rel_diff"].items()))
+            continue
         ref = simulate(sc, ctrl, g, integrator="cvodes", rtol=REF_RTOL, atol=REF_RTOL)
         c10 = simulate(sc, ctrl, g, integrator="cvodes", rtol=1e-10, atol=1e-10)
         row = {"controller": ctrl, "status": ref.status, "cvodes_mae_mm": ref.metrics.mae_mm,
@@ -428,7 +470,9 @@ def markdown(res: dict) -> str:
         "", f"Cheapest setting with worst difference <= {ACCURACY:g}: **{setting}** (uniform RK4 needs "
         f"{fmt(f.get('uniform_substeps_needed'), 'd')} steps per sample; mean forward time of the candidates, ms: "
         + ", ".join(f"{k} {v:.3f}" for k, v in f.get("candidate_forward_ms", {}).items()) + "). "
-        "The tuning.limit optimal-control trajectory is not a case: that module does not exist on this branch.", "",
+        "Cases `limit_*`: the optimal current of `tuning.limit` (each verified profile of `limit.json`) "
+        "applied open loop, CVODES against uniform RK4 (`tuning.ocp.simulate_open_loop`) and the same step "
+        "doubling (`ehss_sym.adaptive.open_loop_states`).", "",
         "## Targets at matched accuracy", "",
         "| figure | value | target | |", "|---|---|---|---|",
         f"| worst MAE rel. diff to CVODES (`mae_rel_diff_accurate_max`) | {fmt(f.get('mae_rel_diff_accurate_max'), '.1e')} "
@@ -500,7 +544,7 @@ def build_parser():
     from ehss_sym.io import OneLineArgumentParser
 
     p = OneLineArgumentParser(prog="benchmarks", usage="python -m benchmarks [--out DIR] [--repeat N] "
-                              "[--scipy-repeat N] [--gains FILE] [--no-tune] [--no-tune-warm] [--no-dask]", description=__doc__.splitlines()[0],
+                              "[--scipy-repeat N] [--gains FILE] [--limit FILE] [--no-tune] [--no-tune-warm] [--no-dask]", description=__doc__.splitlines()[0],
                               allow_abbrev=False,
                               epilog="exit status: 0 done; 2 bad input (one line, checked before any work, nothing "
                                      "written); 1 internal failure; 130 interrupted (nothing written).")
@@ -512,6 +556,8 @@ def build_parser():
                    help=f"repeats of each scipy loop timing (median), 1 .. {MAX_REPEAT} (default 3)")
     p.add_argument("--gains", default="results/tuned_gains.json", metavar="FILE",
                    help="gain sets of the accuracy cases (default: results/tuned_gains.json)")
+    p.add_argument("--limit", default="results/limit.json", metavar="FILE",
+                   help="tuning.limit output whose optimal currents are accuracy cases (default: results/limit.json)")
     p.add_argument("--no-tune", action="store_true", help="skip (e), the tuning command")
     p.add_argument("--no-tune-warm", action="store_true",
                    help="time the tuning command with a cold kernel cache only (no second, warm run)")
@@ -556,7 +602,7 @@ def measure(args) -> dict:
     for ctrl in GAINS:
         for sfx in ("", "_substeps4"):
             fig[f"forward_fast_ms_{ctrl}{sfx}"] = 1e3 * fig[f"forward_fast_s_{ctrl}{sfx}"]
-    table = accuracy(sc, load_cases(Path(args.gains)), log)
+    table = accuracy(sc, load_cases(Path(args.gains), Path(args.limit), sc.n_samples), log)
     for ctrl in GAINS:
         fig[f"mae_rel_diff_scipy_{ctrl}"] = abs(fig[f"mae_mm_scipy_{ctrl}"] / table[f"bench_{ctrl}"]["cvodes_mae_mm"] - 1)
     setting = accurate_setting(sc, table, args.repeat, fig, log)

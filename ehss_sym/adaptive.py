@@ -182,6 +182,66 @@ def _error(xa: np.ndarray, xb: np.ndarray, s: float, span: float, Ts: float) -> 
     return err
 
 
+def double_sample(coarse, fine, n0: int, lev: int, tol: float, err_of, dead: bool = False):
+    """Step 2 of the module docstring for one sample, starting at level ``lev`` (n = n0 * 2^lev).
+
+    ``coarse(n)`` -> x_n; ``fine(n)`` -> (x_n, what the accepted pass carries: x_n itself or Z with
+    its sensitivities). Returns (that payload of the accepted 2n pass, 2n, the next sample's level)."""
+    n = n0 << lev
+    xa = coarse(n)
+    while True:
+        xb, payload = fine(2 * n)
+        err = err_of(xa, xb)
+        if dead or not err > tol or lev == MAX_DOUBLINGS:
+            break
+        xa, n, lev = xb, 2 * n, lev + 1
+    return payload, 2 * n, (lev - 1 if lev > 0 and err * COARSEN < tol else lev)
+
+
+@lru_cache(maxsize=None)
+def _plant_substep(kind: str) -> ca.Function:
+    """``plant_substep(x, i, t, h, p) -> x_next``: one RK4 substep of the plant with i held (p an input)."""
+    x, i, t, h = ca.SX.sym("x", 4), ca.SX.sym("i"), ca.SX.sym("t"), ca.SX.sym("h")
+    p = ca.SX.sym("p", len(P_NAMES))
+    f = ca.Function("plant_substep", [x, i, t, h, p], [_rk4_substep(plant_ode(kind), x, i, t, h, p)],
+                    ["x", "i", "t", "h", "p"], ["x_next"], {"cse": True})
+    assert not f.has_free()
+    return f
+
+
+def open_loop_states(scenario, current, tol: float, n0: int = 1) -> tuple[np.ndarray, int]:
+    """The plant under held currents i_0..i_{N-1} with substeps chosen per sample as the kernels choose
+    them (step doubling from n0, tolerance ``tol``): (states at t_0..t_N, (N+1) x 4; total substeps).
+
+    The open-loop counterpart of the adaptive kernels (no controller), in Python: for checking the
+    discretisation on a given input sequence, e.g. the optimal current of ``tuning.limit``."""
+    from .plant import parameter_vector
+
+    cur = np.asarray(current, float).ravel()
+    if len(cur) != scenario.n_samples:
+        raise ValueError(f"need {scenario.n_samples} currents for the scenario's horizon, got {len(cur)}")
+    step, p, Ts = _plant_substep(scenario.plant), np.asarray(parameter_vector(scenario), float), scenario.Ts
+    par = scenario.params
+    s, span = par.stroke, par.Ps - par.Pr
+    rows, lev, total = [np.asarray(scenario.initial_state(), float)], 0, 0
+    for k, i in enumerate(cur):
+        tk, x0 = k * Ts, rows[-1]
+
+        def run(n):
+            h, x = Ts / n, x0
+            for j in range(n):
+                x = np.array(step(x, i, tk + j * h, h, p), float).ravel()
+            return x
+
+        def fine(n):
+            x = run(n)
+            return x, x
+        x, m, lev = double_sample(run, fine, n0, lev, tol, lambda xa, xb: _error(xa, xb, s, span, Ts))
+        rows.append(x)
+        total += m
+    return np.vstack(rows), total
+
+
 class AdaptiveVM(ca.Callback):
     """The adaptive kernel in CasADi's virtual machine: the C driver's loop, in Python."""
 
@@ -243,25 +303,21 @@ class AdaptiveVM(ca.Callback):
                 return Zs
 
             dead = alive is not None and not Z[alive] > 0
-            lev = 0 if dead else lev0
-            n = n0 << lev
-            xa = run(n)
-            while True:
-                if fns["sub"] is None:
-                    xb = run(2 * n)
-                else:
-                    Zc = accepted(2 * n, Z)
-                    xb = Zc[:4]
-                err = _error(xa, xb, s, span, Ts)
-                if dead or not err > tol or lev == MAX_DOUBLINGS:
-                    break
-                xa, n, lev = xb, 2 * n, lev + 1
-            lev0 = lev - 1 if lev > 0 and err * COARSEN < tol else lev
-            total += 2 * n
             if fns["sub"] is None:
-                Z[:4] = xb
+                def fine(n):
+                    x = run(n)
+                    return x, x
             else:
-                Z = Zc
+                def fine(n):
+                    Zc = accepted(n, Z)
+                    return Zc[:4], Zc
+            out, m, lev0 = double_sample(run, fine, n0, 0 if dead else lev0, tol,
+                                         lambda xa, xb: _error(xa, xb, s, span, Ts), dead)
+            total += m
+            if fns["sub"] is None:
+                Z[:4] = out
+            else:
+                Z = out
             Z = np.array(fns["acc"](Z, self.yd[k], *pp), float).ravel()
         return list(fns["finish"].call([ca.DM(Z), g] + pp)) + [ca.DM(total)]
 

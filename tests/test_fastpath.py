@@ -372,6 +372,46 @@ def test_adaptive_rejects_the_continuous_mode_and_bad_tolerances():
             KernelSpec(sc, loop_config(sc, "pd", "sampled", "rk", 1), substep_tol=bad)
 
 
+def _open_loop_current(sc):
+    """A held current that moves the piston +-0.15 m and the pressures to within 0.1 MPa of Pr and Ps
+    (7 A amplitude: the domain is left)."""
+    t = np.arange(sc.n_samples) * sc.Ts
+    return 6.0 * np.sin(2 * np.pi * 3.0 * t) + 2.0 * np.sign(np.sin(2 * np.pi * 7.0 * t))
+
+
+def test_open_loop_step_doubling_is_uniform_rk4_when_no_sample_refines():
+    """A tolerance that every sample meets at once: each sample is the 2 n0-substep RK4 pass, i.e. the
+    uniform RK4 of ``simulate_open_loop`` with 2 n0 substeps (to rounding)."""
+    from ehss_sym.adaptive import open_loop_states
+    from tuning.ocp import simulate_open_loop
+
+    sc = resolve_scenario("paper", 0.2)
+    cur = _open_loop_current(sc)
+    X, total = open_loop_states(sc, cur, tol=1e300, n0=2)
+    assert total == 4 * sc.n_samples
+    ref = simulate_open_loop(sc, cur, integrator="rk", substeps=4)
+    np.testing.assert_allclose(X, ref.X, rtol=1e-12, atol=1e-9)
+
+
+def test_open_loop_step_doubling_reaches_cvodes_and_refines_where_uniform_rk4_is_off():
+    """Against CVODES at rtol 1e-12: the step-doubling run at tol 1e-11 refines some samples and is within
+    1e-9 of the stroke and of Ps - Pr everywhere; RK4 with one step per sample is not (2e-8)."""
+    from ehss_sym.adaptive import open_loop_states
+    from tuning.ocp import simulate_open_loop
+
+    sc = resolve_scenario("paper", 0.2)
+    cur = _open_loop_current(sc)
+    ref = simulate_open_loop(sc, cur, rtol=1e-12, atol=1e-12)
+    assert ref.domain.status == "ok"
+    scale = np.array([sc.params.stroke, sc.params.stroke, sc.params.Ps - sc.params.Pr, sc.params.Ps - sc.params.Pr])
+    X, total = open_loop_states(sc, cur, tol=1e-11)
+    coarse = simulate_open_loop(sc, cur, integrator="rk", substeps=1)
+    err = np.max(np.abs(X - ref.X)[:, [0, 2, 3]] / scale[[0, 2, 3]])
+    err1 = np.max(np.abs(coarse.X - ref.X)[:, [0, 2, 3]] / scale[[0, 2, 3]])
+    assert err < 1e-9 < err1, (err, err1)
+    assert total > 2 * sc.n_samples
+
+
 @pytest.mark.parametrize("controller, horizon, g, sens", [("pd", 0.2, PD_G, (0, 1)),
                                                           ("adrc", 0.05, ADRC_G, tuple(range(1, 8)))])
 def test_ks_rho_none_drops_the_aggregates_and_keeps_the_rest(controller, horizon, g, sens):
