@@ -89,7 +89,7 @@ class _Memo:
 
     def __init__(self, problem: DesignProblem, members):
         self.problem, self.members = problem, list(members)
-        self.key, self.val, self.count, self.gradients, self.finite = None, None, 0, 0, True
+        self.key, self.val, self.count, self.finite = None, None, 0, True
 
     def __call__(self, u, derivatives: bool = False) -> Values:
         key = tuple(np.asarray(u, float))
@@ -102,7 +102,6 @@ class _Memo:
 
     def _evaluate(self, u, derivatives: bool) -> Values:
         v = self.problem.member_values(np.asarray(u, float), self.members, derivatives)
-        self.gradients += derivatives
         self.finite = v.finite
         if not v.finite:  # stand-in values (derivatives zero) that SLSQP steps back from
             nm, nc, n = len(self.members), len(self.problem.active_rows), len(u)

@@ -91,14 +91,22 @@ class DesignProblem:
         """Indices of the constrained quantities (the current rows only with a current limit)."""
         return np.array([k for k in range(8) if k < 6 or self.margins.current_limit is not None])
 
-    def _spec(self, derivatives: bool) -> KernelSpec:
-        """The objective kernel with sensitivities in the free gains, or without any (values only)."""
+    @cached_property
+    def _specs(self) -> dict[bool, KernelSpec]:
+        """The objective kernel with sensitivities in the free gains (True), or without any (False)."""
         names = GAIN_NAMES[self.cfg.controller]
-        sens = tuple(names.index(n) for n in self.space.free) if derivatives else ()
-        return KernelSpec(self.members[0], self.cfg, "objective", sens, param_input=True, ks_rho=self.ks_rho)
+        sens = tuple(names.index(n) for n in self.space.free)
+        return {d: KernelSpec(self.members[0], self.cfg, "objective", sens if d else (), param_input=True,
+                              ks_rho=self.ks_rho) for d in (True, False)}
+
+    @cached_property
+    def _kernels(self) -> dict:
+        return {}
 
     def _kernel(self, derivatives: bool):
-        return kernel(self._spec(derivatives), self.compiled)
+        if derivatives not in self._kernels:
+            self._kernels[derivatives] = kernel(self._specs[derivatives], self.compiled)
+        return self._kernels[derivatives]
 
     def build(self) -> None:
         """Build (or load) both kernels in this process, so that worker processes find them in the disk cache."""
@@ -106,7 +114,7 @@ class DesignProblem:
 
     def _outputs(self, g, which, derivatives: bool) -> list[dict]:
         """Kernel outputs for the members ``which`` (in order), in worker processes when there are several."""
-        ex, spec = self.executor, self._spec(derivatives)
+        ex, spec = self.executor, self._specs[derivatives]
         if ex is not None and getattr(ex, "workers", 1) > 1 and len(which) > 1:
             self._kernel(derivatives)  # build (or load) once here: the workers find it in the disk cache
             return ex.map(_member_outputs, [(spec, self.compiled, g, self._params[m]) for m in which])
