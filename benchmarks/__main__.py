@@ -61,7 +61,7 @@ REF_RTOL = 1e-12
 shows how far CVODES at 1e-10 is from this reference."""
 UNIFORM = (1, 2, 4, 8, 16, 32, 64, 128)
 """RK4 steps per sample tried (through ``simulate``, the same discretisation as the kernels)."""
-ADAPTIVE = (1e-6, 1e-7, 1e-8)
+ADAPTIVE = (1e-6, 1e-7, 5e-8, 2e-8, 1e-8)
 """Step-doubling tolerances tried (``KernelSpec.substep_tol``, from 1 substep per sample)."""
 MAX_COMPILED_UNIFORM = 32
 """Uniform settings above this are not compiled for timing (the unrolled C grows past 30k lines)."""
