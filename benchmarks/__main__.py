@@ -467,8 +467,10 @@ def markdown(res: dict) -> str:
         worst = f.get("accuracy_worst_rel_diff", {})
         lines.append("| **worst** | | | | " + " | ".join(d(worst.get(s)) for s in settings) + " |")
     lines += [
-        "", f"Cheapest setting with worst difference <= {ACCURACY:g}: **{setting}** (uniform RK4 needs "
-        f"{fmt(f.get('uniform_substeps_needed'), 'd')} steps per sample; mean forward time of the candidates, ms: "
+        "", f"Cheapest setting with worst difference <= {ACCURACY:g}: **{setting}** ("
+        + (f"uniform RK4 needs {f['uniform_substeps_needed']} steps per sample"
+           if f.get("uniform_substeps_needed") is not None else f"no uniform RK4 setting up to {UNIFORM[-1]} steps "
+           "per sample meets it on every case") + "; mean forward time of the candidates, ms: "
         + ", ".join(f"{k} {v:.3f}" for k, v in f.get("candidate_forward_ms", {}).items()) + "). "
         "Cases `limit_*`: the optimal current of `tuning.limit` (each verified profile of `limit.json`) "
         "applied open loop, CVODES against uniform RK4 (`tuning.ocp.simulate_open_loop`) and the same step "
