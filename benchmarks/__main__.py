@@ -1,8 +1,9 @@
 """``python -m benchmarks``: measure the fast path and write results/benchmarks.{json,md}.
 
 (0) accuracy first: every case of ``results/tuned_gains.json`` (paper, tuned, robust, tuned_b0 sets;
-    Table II runs up to its stop) and the optimal current of ``results/limit.json`` (open loop) is run with CVODES at rtol 1e-10 and with each fast setting (RK4
-    with 1..128 steps per sample, and substeps chosen per sample by step doubling,
+    Table II runs up to its stop) and the optimal currents of ``results/limit.json`` (open loop) is run
+    with CVODES at rtol 1e-10 and with each fast setting (RK4 with 1..128 steps per sample, and
+    substeps chosen per sample by step doubling,
     ``ehss_sym.adaptive``); the *accurate* setting is the cheapest whose relative MAE difference is
     <= 1e-6 on every case. The ``*_accurate*`` figures are measured at it;
 (a) one 5 s closed-loop run, PD and ADRC: fast path vs a plain scipy ``solve_ivp`` loop
