@@ -288,3 +288,16 @@ def test_reference_ranges_take_the_per_member_path(tmp_path, inputs):
                        integrator="rk", substeps=SUBSTEPS, horizon=0.2)
         assert r["status"] == sim.status
         assert float(r["mae_mm"]) == pytest.approx(sim.metrics.mae_mm, rel=1e-9)
+
+
+def test_verify_runs_give_the_same_bytes_though_each_uses_its_own_temporary_gains_file():
+    """tuning.verify hands its gain sets to the Monte Carlo through a fresh temporary file; the report names
+    the gains, not that file's random path, so two runs write identical robustness files."""
+    from tuning import verify
+
+    report = {"settings": {"scenario": "paper", "mode": "sampled", "substeps": SUBSTEPS}, "gain_sets": GAIN_SETS[:2]}
+    first, files1 = verify.run_robustness(report, quick=True, quiet=True)
+    second, files2 = verify.run_robustness(report, quick=True, quiet=True)
+    assert "/tmp" not in first["settings"]["gains_file"] and "ehss_verify_mc" not in files1["robustness.md"].decode()
+    for name in ("robustness.json", "robustness.md", "robustness_runs.csv"):
+        assert files1[name] == files2[name], name

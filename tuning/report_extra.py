@@ -102,10 +102,17 @@ def render(v: dict) -> list[str]:
     if not lim["available"]:
         L += [f"`limit.json` not found: run `{LIMIT_COMMAND}`.", ""]
     else:
+        unconverged = [n for n, p in lim["profiles"].items() if not p["solver"].get("success")]
         L += [f"Open-loop optimal control of the held current (`{lim['command']}`): the best MAE any controller "
               f"(even one that knows the reference and disturbance in advance) can reach on this plant inside the "
               f"domain and the profile's margins, re-simulated with CVODES. The stroke bound alone is "
-              f"{_f(lim['stroke_bound_mm'])} mm.", "",
+              f"{_f(lim['stroke_bound_mm'])} mm.", ""]
+        if unconverged:
+            L += [f"IPOPT did not converge for {', '.join(unconverged)}: there the verified MAE is an upper bound on "
+                  "the limit (a trajectory that stays inside the domain and the margins), not the limit itself, and "
+                  "MAE / limit understates how far a controller is from it. The bound depends on the warm start "
+                  "(the tuned PD loop) and tightens with more rounds (`--rounds`).", ""]
+        L += [
               "| profile | margins | NLP MAE [mm] | verified MAE [mm] | status | IPOPT | iterations | wall [s] | max |i| [A] |",
               "|---|---|---|---|---|---|---|---|---|"]
         for name, p in lim["profiles"].items():

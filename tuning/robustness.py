@@ -378,11 +378,13 @@ def summarise(s: dict, recs: list[RunRecord], values: np.ndarray, uset: Uncertai
     }
 
 
-def build_report(args, prep, values, records) -> dict:
+def build_report(args, prep, values, records, gains_label: str | None = None) -> dict:
+    """The report; ``gains_label`` names the gains file in it instead of its path (``tuning.verify``
+    passes its gain sets through a temporary file whose name would change every run)."""
     sc, uset = prep["scenario"], prep["uset"]
     entries = [summarise(s, records[(s["controller"], s["label"])], values, uset) for s in prep["sets"]]
     return {
-        "settings": {"gains_file": args.gains, "scenario": sc.name, "uncertainty_set": uset.name,
+        "settings": {"gains_file": gains_label or args.gains, "scenario": sc.name, "uncertainty_set": uset.name,
                      "samples": args.samples, "seed": args.seed, "horizon_s": sc.horizon, "mode": prep["mode"],
                      "integrator": "rk", "substeps": prep["substeps"], "chunk": CHUNK,
                      "overrides": parse_overrides(args.overrides)},
@@ -520,7 +522,7 @@ def figure_png(report: dict, records: dict) -> bytes:
 
 
 # --------------------------------------------------------------------------- command
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, gains_label: str | None = None) -> int:
     args, status = build_parser().parse_or_status(argv)
     if args is None:
         return status
@@ -535,7 +537,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{'s' * (n_sets > 1)}, seed {args.seed}, {prep['executor'].workers} worker(s)")
         values, records = monte_carlo(prep["scenario"], prep["uset"], prep["sets"], args.samples, args.seed,
                                       prep["mode"], prep["substeps"], prep["executor"], log)
-        report = build_report(args, prep, values, records)
+        report = build_report(args, prep, values, records, gains_label)
         texts = (eio.json_text(report), markdown_text(report), runs_csv_text(report, values, records),
                  figure_png(report, records))
         files = dict(zip(OUTPUT_FILES, texts))

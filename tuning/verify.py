@@ -209,7 +209,7 @@ def run_robustness(tuned_report: dict, quick: bool, quiet: bool) -> tuple[dict, 
         argv = ["--gains", gains, "--out", out] + (["--samples", "50"] if quick else []) + (["--quiet"] if quiet else [])
         err = io.StringIO()
         with contextlib.redirect_stderr(err):
-            code = robustness.main(argv)
+            code = robustness.main(argv, gains_label="tuned_gains.json (the gain sets of this verify run)")
         if code == 130:
             raise KeyboardInterrupt
         if code != 0:
