@@ -83,7 +83,7 @@ class _Memo:
     """Values of the active members at the last u (SLSQP asks for f, g, and their derivatives apart).
 
     A new u is evaluated without derivatives; they are computed at that u only when SLSQP asks for
-    them. Measured on the paper scenario: ADRC's line search tries about 3.9 points per iteration and
+    them. Measured on the paper scenario: ADRC's line search tries about 3.4 points per iteration and
     asks for derivatives at one of them (341 points, 88 gradients in 100 iterations; PD 51 and 24 in 25),
     and the values alone cost about a third of values with derivatives."""
 
