@@ -198,6 +198,14 @@ def double_sample(coarse, fine, n0: int, lev: int, tol: float, err_of, dead: boo
     return payload, 2 * n, (lev - 1 if lev > 0 and err * COARSEN < tol else lev)
 
 
+def _substeps(step: ca.Function, x, i: float, tk: float, Ts: float, n: int, extra=()) -> np.ndarray:
+    """n RK4 substeps of one sample, i held: ``step(x, i, t, h, *extra)`` (``ad_trial``'s signature)."""
+    h = Ts / n
+    for j in range(n):
+        x = np.array(step(x, i, tk + j * h, h, *extra), float).ravel()
+    return x
+
+
 @lru_cache(maxsize=None)
 def _plant_substep(kind: str) -> ca.Function:
     """``plant_substep(x, i, t, h, p) -> x_next``: one RK4 substep of the plant with i held (p an input)."""
@@ -228,15 +236,10 @@ def open_loop_states(scenario, current, tol: float, n0: int = 1) -> tuple[np.nda
         tk, x0 = k * Ts, rows[-1]
 
         def run(n):
-            h, x = Ts / n, x0
-            for j in range(n):
-                x = np.array(step(x, i, tk + j * h, h, p), float).ravel()
-            return x
+            return _substeps(step, x0, i, tk, Ts, n, (p,))
 
-        def fine(n):
-            x = run(n)
-            return x, x
-        x, m, lev = double_sample(run, fine, n0, lev, tol, lambda xa, xb: _error(xa, xb, s, span, Ts))
+        x, m, lev = double_sample(run, lambda n: (run(n),) * 2, n0, lev, tol,
+                                  lambda xa, xb: _error(xa, xb, s, span, Ts))
         rows.append(x)
         total += m
     return np.vstack(rows), total
@@ -291,10 +294,7 @@ class AdaptiveVM(ca.Callback):
             x0, i = Z[:4], float(Z[nx])
 
             def run(n):
-                h, x = Ts / n, x0
-                for j in range(n):
-                    x = np.array(fns["trial"](x, i, tk + j * h, h, *pp), float).ravel()
-                return x
+                return _substeps(fns["trial"], x0, i, tk, Ts, n, pp)
 
             def accepted(n, Zs):
                 h = Ts / n
@@ -305,8 +305,7 @@ class AdaptiveVM(ca.Callback):
             dead = alive is not None and not Z[alive] > 0
             if fns["sub"] is None:
                 def fine(n):
-                    x = run(n)
-                    return x, x
+                    return (run(n),) * 2
             else:
                 def fine(n):
                     Zc = accepted(n, Z)

@@ -110,7 +110,8 @@ class DesignProblem:
 
     def build(self) -> None:
         """Build (or load) both kernels in this process, so that worker processes find them in the disk cache."""
-        self._kernel(True), self._kernel(False)
+        for derivatives in (True, False):
+            self._kernel(derivatives)
 
     def _outputs(self, g, which, derivatives: bool) -> list[dict]:
         """Kernel outputs for the members ``which`` (in order), in worker processes when there are several."""

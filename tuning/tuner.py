@@ -168,13 +168,23 @@ class TuneTask:
     ks_rho: float = KS_RHO
     x0: object = None
 
+    @property
+    def robust(self) -> bool:
+        return len(self.members) > 1
+
+    @property
+    def run_members(self) -> tuple:
+        """Plants of a nominal run's global phase (default: the nominal plant)."""
+        return tuple(self.global_members) if self.global_members else tuple(self.members[:1])
+
+    @property
+    def run_iter(self) -> int:
+        """SLSQP iterations of a run's local phase: a third of ``max_iter`` is kept for the polish of a
+        nominal set; a robust run has ``max_iter`` per exchange round."""
+        return self.max_iter if self.robust else max(1, (2 * self.max_iter) // 3)
+
     def jobs(self) -> list["RunJob"]:
-        robust = len(self.members) > 1
-        gm = tuple(self.global_members) if self.global_members else tuple(self.members[:1])
-        first = self.max_iter if robust else max(1, (2 * self.max_iter) // 3)
-        return [RunJob(self.label, self.space, self.cfg, tuple(self.members), gm, self.margins, r, self.runs,
-                       self.seed, self.max_evals, first, self.objective, self.compiled, self.ks_rho,
-                       self.x0 if r == 0 else None) for r in range(self.runs)]
+        return [RunJob(self, r) for r in range(self.runs)]
 
 
 def tune(label: str, space: SearchSpace, cfg, members, margins: DesignMargins, *, runs: int, seed: int,
@@ -200,7 +210,7 @@ def tune_many(tasks, executor=None, log=None) -> list[TuneResult]:
             # runs in parallel, each one serial inside; the kernels are built here first, so the
             # workers load them from the disk cache instead of compiling them twice
             for task in tasks:
-                _prebuild(task.jobs()[0])
+                _prebuild(task)
             order = sorted(range(len(jobs)), key=lambda k: (-_job_weight(jobs[k][1]), k))
             task_log = log if isinstance(log, PrintLog) else None
             done = executor.map(run_job, [(jobs[k][1], task_log) for k in order])
@@ -215,8 +225,9 @@ def tune_many(tasks, executor=None, log=None) -> list[TuneResult]:
 
 def _job_weight(job: "RunJob") -> float:
     """Rough cost of a run, for the order of the map only (never for a result)."""
-    n = len(job.members)
-    return job.max_evals * (1 + min(n - 1, GLOBAL_STRESS)) + 50 * job.max_iter * min(n, 10) * job.space.n
+    t = job.task
+    n = len(t.members)
+    return t.max_evals * (1 + min(n - 1, GLOBAL_STRESS)) + 50 * t.run_iter * min(n, 10) * t.space.n
 
 
 def _finish(task: TuneTask, outs, executor, say) -> TuneResult:
@@ -225,7 +236,7 @@ def _finish(task: TuneTask, outs, executor, say) -> TuneResult:
     label, space, cfg, members, margins = task.label, task.space, task.cfg, task.members, task.margins
     objective, compiled, max_iter = task.objective, task.compiled, task.max_iter
     ctrl = cfg.controller
-    robust = len(members) > 1
+    robust = task.robust
     granted = [g for g, _, _ in outs]
     answers = [a for _, a, _ in outs if a is not None]
     busy = sum(sec for _, _, sec in outs)
@@ -270,30 +281,17 @@ def _finish(task: TuneTask, outs, executor, say) -> TuneResult:
 
 @dataclass(frozen=True)
 class RunJob:
-    """One independent run of ``tune``: its global phase and the local phase from its best point."""
+    """Independent run ``run`` of ``task``: its global phase and the local phase from its best point."""
 
-    label: str
-    space: SearchSpace
-    cfg: object
-    members: tuple
-    global_members: tuple
-    margins: DesignMargins
+    task: TuneTask
     run: int
-    runs: int
-    seed: int
-    max_evals: int
-    max_iter: int
-    objective: str
-    compiled: bool
-    ks_rho: float
-    x0: object = None
 
 
-def _prebuild(job: RunJob) -> None:
-    """Build (or load) the kernels a run uses, in this process, before the runs fan out."""
-    DesignProblem(job.space, job.cfg, job.members, job.margins, job.ks_rho, job.compiled).build()
-    u = np.full(job.space.n, 0.5)
-    Evaluator(job.space, job.cfg, job.members[:2], job.margins, job.compiled)(u)
+def _prebuild(t: TuneTask) -> None:
+    """Build (or load) the kernels a task's runs use, in this process, before the runs fan out."""
+    DesignProblem(t.space, t.cfg, t.members, t.margins, t.ks_rho, t.compiled).build()
+    u = np.full(t.space.n, 0.5)
+    Evaluator(t.space, t.cfg, t.members[:2], t.margins, t.compiled)(u)
 
 
 def run_job(item, executor=None) -> tuple[GlobalRun, "Answer | None", float]:
@@ -304,28 +302,27 @@ def run_job(item, executor=None) -> tuple[GlobalRun, "Answer | None", float]:
     from threadpoolctl import threadpool_limits
 
     job, log = item
+    t, r = job.task, job.run
     t0 = time.perf_counter()
     say = log or (lambda msg: None)
-    ctrl, r, label = job.cfg.controller, job.run, job.label
-    robust = len(job.members) > 1
+    ctrl, label = t.cfg.controller, t.label
     with threadpool_limits(limits=1):
         def glog(gen, f):
-            say(f"[{label} {ctrl}] global run {r + 1}/{job.runs} generation {gen}: best fitness {f:.4f} mm")
-        if robust:
-            g = _robust_global(job.space, job.cfg, job.members, job.margins, r, job.seed, job.max_evals,
-                               job.compiled, executor, glog)
+            say(f"[{label} {ctrl}] global run {r + 1}/{t.runs} generation {gen}: best fitness {f:.4f} mm")
+        if t.robust:
+            g = _robust_global(t.space, t.cfg, t.members, t.margins, r, t.seed, t.max_evals, t.compiled, executor,
+                               glog)
         else:
-            ev = Evaluator(job.space, job.cfg, job.global_members, job.margins, job.compiled, executor)
-            g = global_run(ev, r, job.seed, job.max_evals, x0=job.x0, log=glog,
+            ev = Evaluator(t.space, t.cfg, t.run_members, t.margins, t.compiled, executor)
+            g = global_run(ev, r, t.seed, t.max_evals, x0=t.x0 if r == 0 else None, log=glog,
                            sigma0=SIGMA0_BY_CONTROLLER.get(ctrl, SIGMA0))
-        say(f"[{label} {ctrl}] global run {r + 1}/{job.runs}: {g.generations} generations, {g.evaluations} runs, "
+        say(f"[{label} {ctrl}] global run {r + 1}/{t.runs}: {g.generations} generations, {g.evaluations} runs, "
             f"best {g.best_fitness:.4f} mm ({'feasible' if g.feasible else 'infeasible'}), CMA-ES stop: {g.stop}")
         if not g.feasible:
             return g, None, time.perf_counter() - t0
-        problem = DesignProblem(job.space, job.cfg, job.members, job.margins, job.ks_rho, job.compiled,
-                                executor if robust else None)
-        a = _refine(problem, g, job.members, job.margins, job.max_iter, job.objective, job.compiled, executor,
-                    say, label)
+        problem = DesignProblem(t.space, t.cfg, t.members, t.margins, t.ks_rho, t.compiled,
+                                executor if t.robust else None)
+        a = _refine(problem, g, t.members, t.margins, t.run_iter, t.objective, t.compiled, executor, say, label)
     return g, a, time.perf_counter() - t0
 
 
