@@ -56,7 +56,7 @@ print(f"FAST = {FAST}")
 
 
 def problem(controller, horizon):
-    """Every gain but b0 free, RK4 at 4 substeps (the tuning's integrator), interpreted (no C compile)."""
+    """Every gain but b0 free, RK4 at 4 substeps (half the tuner's 8, to keep the notebook quick), interpreted (no C compile)."""
     sc = PRESETS["paper"].with_horizon(horizon)
     cfg = loop_config(sc, controller, "sampled", "rk", 4, 1e-8, 1e-10)
     free = tuple(n for n in GAIN_NAMES[controller] if n != "b0")

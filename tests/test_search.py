@@ -2,7 +2,8 @@
 
 - ``local_solve`` + ``certificate`` on a convex quadratic with one linear constraint (the KKT
   point is solved by hand below), and on one whose optimum lies on a box bound;
-- a point perturbed from the optimum is reported NOT converged;
+- a point perturbed from the optimum is reported NOT converged, and the descent probe finds the fall
+  along the constraint that a hand calculation gives, up to a cliff where the values stop being finite;
 - the epigraph (worst-case) form on two quadratics whose minimax point is known;
 - ``global_run`` (screening + CMA-ES) finds the global minimum of a multimodal function whose
   minimum is known (a Rastrigin-like bowl), the same way with the same seed.
@@ -15,7 +16,7 @@ import numpy as np
 import pytest
 
 from tuning.globalsearch import global_run
-from tuning.local import BACKOFF, KKT_TOL, certificate, local_solve
+from tuning.local import BACKOFF, KKT_TOL, certificate, descent_probe, local_solve
 from tuning.problem import Values
 
 
@@ -116,6 +117,33 @@ def test_derivatives_are_computed_only_where_slsqp_asks_and_change_nothing():
     # every new point is evaluated without derivatives; derivatives only where asked (and by the certificates)
     assert lazy.calls[False] == a.evaluations
     assert lazy.calls[True] < lazy.calls[False]
+
+
+class CliffProblem(QuadraticProblem):
+    """QuadraticProblem whose values are NaN for u0 < 0.6049 (a loop leaving the domain)."""
+
+    def member_values(self, u, which=None, derivatives=True):
+        v = super().member_values(u, which, derivatives)
+        if u[0] < 0.6049:
+            return Values(v.J * np.nan, v.dJ, v.c, v.dc, v.qmax, v.ks)
+        return v
+
+
+def test_descent_probe_finds_the_hand_computed_fall_along_the_constraint_and_stops_at_a_cliff():
+    """From p = (0.61, 0.39) - BACKOFF/2 on the constraint u0 + u1 = 1 - BACKOFF, the probe's direction is
+    d = (-1, 1)/sqrt(2), the tangential part of p - a is t0 = -0.02/sqrt(2), so J(p + h d) - J(p) =
+    50 (2 t0 h + h^2): largest fall at the probe's step 1e-2 (< |t0|), 9.142e-3; with the cliff at
+    u0 = 0.6049 the step 1e-2 (u0 = 0.6029) is the edge and the fall is that of 1e-3."""
+    p = np.array([0.61, 0.39]) - BACKOFF / 2
+    t0 = -0.02 / np.sqrt(2)
+    fall = lambda h: -50 * (2 * t0 * h + h * h)  # noqa: E731
+    smooth = descent_probe(QuadraticProblem([(0.8, 0.6)], 1.0), p)
+    assert smooth["slope_mm"] == pytest.approx(100 * abs(t0), rel=1e-9)
+    assert smooth["best_step"] == 1e-2 and smooth["edge_step"] is None
+    assert smooth["best_decrease_mm"] == pytest.approx(fall(1e-2), rel=1e-6)
+    cliff = descent_probe(CliffProblem([(0.8, 0.6)], 1.0), p)
+    assert cliff["edge_step"] == 1e-2 and cliff["best_step"] == 1e-3
+    assert cliff["best_decrease_mm"] == pytest.approx(fall(1e-3), rel=1e-6)
 
 
 class _Rastrigin:

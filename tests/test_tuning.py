@@ -151,8 +151,9 @@ def test_resimulating_the_tables_gains_with_the_command_reproduces_the_mae(pd_ru
 
 
 def test_robust_set_holds_its_margins_on_every_member_and_costs_mae(tmp_path):
-    """The robust PD of a 0.3 s run: every member of its check set, re-simulated by plain simulate for
-    the worst ones, stays 'ok' inside the practical margins; its worst case is not below its nominal MAE."""
+    """The robust PD of a 0.3 s run: every member of its check set, re-simulated by plain simulate (with
+    the nominal sets' RK4 steps), stays 'ok' inside the practical margins and gives the reported worst
+    case, which is not below its nominal MAE."""
     out = tmp_path / "r"
     out.mkdir()
     argv = ["--controller", "pd", "--horizon", "0.3", "--runs", "1", "--evals", "150", "--max-iter", "60",
@@ -177,6 +178,9 @@ def test_robust_set_holds_its_margins_on_every_member_and_costs_mae(tmp_path):
         assert lo <= np.min(r.P1) and np.max(r.P1) <= hi and lo <= np.min(r.P2) and np.max(r.P2) <= hi
         worst.append(r.metrics.mae_mm)
     assert max(worst) == pytest.approx(rob["worst_mae_mm"], rel=1e-9)
+    # tuned with fewer RK4 steps, checked on every member with the nominal sets' steps
+    assert report["settings"]["robust_substeps"] == optimize.ROBUST_SUBSTEPS < report["settings"]["substeps"]
+    assert rob["check"]["members_substeps"] == report["settings"]["substeps"] and rob["check"]["members_inside"]
 
 
 def test_stroke_bound_matches_quadrature():

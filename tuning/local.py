@@ -69,6 +69,8 @@ class Certificate:
     reason: str
     """Named termination reason: ``converged``, ``kkt residual above tolerance``, ``infeasible``,
     ``iteration limit``, ``non-finite evaluation``."""
+    probe: dict | None = None
+    """For a feasible one-plant answer that is not converged: ``descent_probe``'s findings."""
 
     def as_dict(self) -> dict:
         def num(x):
@@ -76,7 +78,7 @@ class Certificate:
 
         return {"converged": self.converged, "optimality": num(self.optimality), "tolerance": self.tolerance,
                 "feasibility": num(self.feasibility), "active": self.active, "method": self.method,
-                "iterations": self.iterations, "reason": self.reason}
+                "iterations": self.iterations, "reason": self.reason, "probe": self.probe}
 
 
 class _Memo:
@@ -164,6 +166,11 @@ def _merit(v: Values, kind: str) -> tuple[float, float]:
     return max(0.0, float(np.max(v.c)) + BACKOFF - FEAS_TOL), _objective_value(v, kind)
 
 
+def _better(a: tuple[float, float], b: tuple[float, float]) -> bool:
+    """Merit a is better than b: less violation, or both feasible and a lower objective."""
+    return a[0] < b[0] or (a[0] == b[0] == 0.0 and a[1] < b[1])
+
+
 @dataclass
 class LocalResult:
     u: np.ndarray
@@ -201,7 +208,7 @@ def local_solve(problem: DesignProblem, u0, members=(0,), max_iter: int = 150, k
         vc = memo(cand)
         mc = _merit(vc, kind)
         # a candidate where the loop blows up is never taken, whatever its stand-in values say
-        better = memo.finite and (mc[0] < merit[0] or (mc[0] == merit[0] == 0.0 and mc[1] < merit[1]))
+        better = memo.finite and _better(mc, merit)
         if better:
             interior = np.all((cand > lo + 1e-9 * delta) | (lo <= 0.0)) and np.all((cand < hi - 1e-9 * delta) | (hi >= 1.0))
             at_edge = bool(np.any(np.abs(cand - u) > 0.99 * delta)) or not interior
@@ -218,7 +225,51 @@ def local_solve(problem: DesignProblem, u0, members=(0,), max_iter: int = 150, k
     cert = certificate(problem, u, members, total, kind=kind)
     if not cert.converged and total >= max_iter and cert.reason == "kkt residual above tolerance":
         cert.reason = "iteration limit"
+    if not cert.converged and cert.feasibility <= FEAS_TOL and kind == "single":
+        cert.probe = descent_probe(problem, u, members[0])
     return LocalResult(u, v, total, memo.count, message, cert)
+
+
+PROBE_STEPS = tuple(10.0 ** k for k in range(-9, -1))
+"""Steps of ``descent_probe`` (unit-box 2-norm)."""
+
+
+def descent_probe(problem: DesignProblem, u, member: int = 0) -> dict:
+    """How much a feasible answer that is not certified could still gain along its steepest descent.
+
+    The direction is -grad J projected onto the tangent space of the near-active constraints and bounds
+    (the direction a first-order method would take). Along it the values are computed at the steps
+    ``PROBE_STEPS``: ``best_decrease_mm`` is the largest fall of J at a step that stays feasible
+    (c + BACKOFF <= FEAS_TOL, finite), ``edge_step`` the first step that is not feasible or does not
+    descend (None: all do). On the paper scenario the ADRC answers' KKT residuals stay at 1e-2 .. 4
+    while this fall is at most a few 1e-3 mm: J falls at the predicted rate until the loop leaves the
+    domain one step further (a jump of J by hundreds of mm) or a strongly curved constraint is crossed.
+    It is a one-direction probe, evidence not proof: other directions are not tried."""
+    u = np.asarray(u, float)
+    v = problem.member_values(u, [member])
+    if not v.finite:
+        return {"direction": "projected steepest descent", "best_decrease_mm": None, "edge_step": None}
+    n = len(u)
+    rows = [v.dc[0, r] for r in range(v.c.shape[1]) if v.c[0, r] + BACKOFF >= -ACTIVE_TOL]
+    rows += [np.eye(n)[k] for k in range(n) if u[k] <= 1e-9 or u[k] >= 1 - 1e-9]
+    g = v.dJ[0]
+    if rows:
+        q, _ = np.linalg.qr(np.array(rows).T)
+        g = g - q @ (q.T @ g)
+    slope = float(np.linalg.norm(g))
+    best, best_step, edge = 0.0, None, None
+    if slope > 0:
+        d = -g / slope
+        for h in PROBE_STEPS:
+            w = problem.member_values(np.clip(u + h * d, 0.0, 1.0), [member], derivatives=False)
+            fall = float(v.J[0] - w.J[0]) if w.finite else -np.inf
+            if not (w.finite and float(np.max(w.c)) + BACKOFF <= FEAS_TOL and fall > 0):
+                edge = h
+                break
+            if fall > best:
+                best, best_step = fall, h
+    return {"direction": "projected steepest descent", "slope_mm": slope, "best_decrease_mm": best,
+            "best_step": best_step, "edge_step": edge}
 
 
 def certificate(problem: DesignProblem, u, members=(0,), iterations: int = 0, trust=None,

@@ -69,6 +69,14 @@ TUNING_SUBSTEPS = 8
 """RK4 steps per sample while tuning. Tuned loops ride the pressure bounds, where the valve term's
 sqrt has an unbounded derivative: with 4 substeps a longer search exploits the RK4 error (the
 winner then fails the 1e-4 CVODES check); 8 passes it on the paper scenario."""
+ROBUST_SUBSTEPS = 2
+"""RK4 steps per sample while tuning a robust set. Its margins keep every feasible loop away from the
+pressure bounds and the stroke ends, where the RK4 error lives. Measured at the robust winners of the
+previous tuning (made with 8), on the nominal plant and the 64 corners of 'practical': the MAE's largest
+relative difference from CVODES (rtol 1e-10) was 1.4e-9 with 1 step, 3.9e-10 with 2, 4.2e-10 with 8
+(the comparison's floor). 2 keeps a factor 2 for the stiffer loops the search passes through; the ADRC
+kernels cost 2.3x (values) and 3.4x (with gradients) less than with 8. The answer is re-checked on every
+member with ``--substeps`` (``tuning.tuner.trust_check``; the tables report those numbers)."""
 
 _margin_fraction = float_in(0.0, 0.49, "fraction", low_open=False)
 """--pressure-margin: a fraction of Ps - Pr in [0, 0.49]."""
@@ -97,6 +105,9 @@ def build_parser() -> OneLineArgumentParser:
     p.add_argument("--substeps", type=substeps_type, default=TUNING_SUBSTEPS, metavar="N",
                    help=f"RK4 steps per sample while tuning (default {TUNING_SUBSTEPS}, at most {MAX_SUBSTEPS}); "
                         "the winner is checked with CVODES at rtol 1e-10")
+    p.add_argument("--robust-substeps", type=substeps_type, default=ROBUST_SUBSTEPS, metavar="N",
+                   help=f"RK4 steps per sample while tuning the robust sets (default {ROBUST_SUBSTEPS}); their "
+                        "answer is re-checked on every member with --substeps")
     p.add_argument("--horizon", type=horizon_type, default=None, metavar="SECONDS",
                    help=f"simulated time [s], a whole number of samples, at most {MAX_TUNING_SAMPLES} samples "
                         "(default: the scenario's)")
@@ -253,11 +264,12 @@ def run(args, prep, log) -> dict:
             runs = min(args.runs, ROBUST_RUNS) if robust else args.runs
             ev = max(1, int(evals * ROBUST_EVALS_FACTOR)) if robust else evals
             max_iter = args.max_iter or (ROBUST_MAX_ITER if robust else DEFAULT_MAX_ITER[ctrl])
+            tune_cfg = loop_config(sc, ctrl, args.mode, "rk", args.robust_substeps) if robust else cfg
             log(f"[{label} {ctrl}] tuning {', '.join(space.free)} over {len(members)} plant(s), margins "
                 f"{margins.as_dict()}: {runs} global runs of {ev} simulations")
-            tasks.append(TuneTask(label, space, cfg, tuple(members), margins, runs, args.seed, ev, max_iter,
+            tasks.append(TuneTask(label, space, tune_cfg, tuple(members), margins, runs, args.seed, ev, max_iter,
                                   args.robust_objective if robust else "single", compiled=not args.no_compile,
-                                  ks_rho=args.ks_rho))
+                                  ks_rho=args.ks_rho, check_cfg=cfg))
     # every set's runs share the workers (one map); the sets' answers do not depend on it
     for task, res in zip(tasks, tune_many(tasks, prep["executor"], log)):
         ctrl, label, space, margins, members = task.cfg.controller, task.label, task.space, task.margins, task.members
@@ -272,15 +284,16 @@ def run(args, prep, log) -> dict:
         if res.best is None:
             continue
         b = res.best
-        entry = gain_set(sc, task.cfg, label, b.gains, margins)
+        entry = gain_set(sc, task.check_cfg, label, b.gains, margins)
         cert = b.certificate.as_dict()
         entry.update(certificate={k: cert[k] for k in ("converged", "optimality", "tolerance", "method",
-                                                       "iterations")},
+                                                       "iterations", "probe") if cert[k] is not None},
                      termination=cert["reason"], ks_gap=b.ks_gap, free=list(space.free),
                      agreement={"runs": len(res.global_runs), "within_0.5%": res.agreement},
                      check=b.check)
         if label == "robust":
-            entry.update(worst_mae_mm=b.worst_mae_mm, nominal_mae_mm=entry["mae_mm"],
+            worst = (b.check or {}).get("members_worst_mae_mm", b.worst_mae_mm)  # with --substeps, as mae_mm
+            entry.update(worst_mae_mm=worst, nominal_mae_mm=entry["mae_mm"],
                          uncertainty_set=prep["uncertainty"].name, robust_objective=args.robust_objective,
                          check_members=len(members) - 1, active_members=len(b.active_members))
         gain_sets[ctrl].append(entry)
@@ -293,7 +306,8 @@ def run(args, prep, log) -> dict:
     uset = prep["uncertainty"]
     report = {
         "settings": {"scenario": sc.name, "controllers": list(prep["controllers"]), "sets": prep["labels"],
-                     "mode": args.mode, "integrator": "rk", "substeps": args.substeps, "horizon_s": sc.horizon,
+                     "mode": args.mode, "integrator": "rk", "substeps": args.substeps,
+                     "robust_substeps": args.robust_substeps, "horizon_s": sc.horizon,
                      "runs": args.runs, "evals": args.evals, "seed": args.seed, "max_iter": args.max_iter,
                      "free_extra": prep["extra"], "design_margins": prep["margins"].as_dict(),
                      "uncertainty_set": None if uset is None else uset.as_dict(),

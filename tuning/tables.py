@@ -28,7 +28,14 @@ def _cert(s):
     if not c:
         return None
     return f"{'converged' if c['converged'] else 'NOT converged'} (KKT {c['optimality']:.1e} <= {c['tolerance']:.0e})" \
-        if c["converged"] else ("NOT converged (KKT " + ("n/a" if c["optimality"] is None else f"{c['optimality']:.1e}") + ")")
+        if c["converged"] else ("NOT converged (KKT " + ("n/a" if c["optimality"] is None else f"{c['optimality']:.1e}")
+                                + _probe(c.get("probe")) + ")")
+
+
+def _probe(p) -> str:
+    if not p or p.get("best_decrease_mm") is None:
+        return ""
+    return f"; steepest feasible descent gains {p['best_decrease_mm']:.1e} mm"
 
 
 def _agree(s):

@@ -105,7 +105,7 @@ class TuneResult:
     runs share the workers) plus its polish and checks."""
 
 
-def exact_members(space: SearchSpace, cfg, members, gains, margins: DesignMargins, compiled=True, executor=None):
+def exact_members(cfg, members, gains, margins: DesignMargins, compiled=True, executor=None):
     """Exact MAE [mm] and (inside margins, status) of one gain set on every member plant."""
     kw = {"executor": executor} if executor is not None else {}
     if len(members) > 1:
@@ -130,22 +130,39 @@ def _sim_inside(r, margins: DesignMargins, params) -> tuple[bool, float]:
     return worst <= 0, worst
 
 
-def trust_check(cfg, scenario, gains, mae_mm: float, margins: DesignMargins) -> dict:
-    """CVODES at rtol 1e-10 agrees to TRUST_RTOL and stays inside; a LONG_FACTOR horizon stays inside."""
+def trust_check(cfg, scenario, gains, mae_mm: float, margins: DesignMargins, check_cfg=None, members=(),
+                worst_mae_mm: float | None = None, compiled: bool = True, executor=None) -> dict:
+    """CVODES at rtol 1e-10 agrees to TRUST_RTOL and stays inside; a LONG_FACTOR horizon stays inside.
+
+    ``check_cfg``: the loop the long horizon is run with (default ``cfg``). With ``members`` (a robust
+    answer, tuned with fewer RK4 steps than ``check_cfg``'s) every member is also re-run with
+    ``check_cfg``: all must stay inside the margins and the worst MAE must agree with ``worst_mae_mm``
+    to TRUST_RTOL."""
     ctrl = cfg.controller
+    check_cfg = check_cfg or cfg
     g = gains_from_vector(ctrl, gains)
     r = simulate(scenario, ctrl, g, cfg.mode, "cvodes", rtol=1e-10, atol=1e-10)
     m = r.metrics.mae_mm
     rel = None if m is None or mae_mm is None else abs(m - mae_mm) / abs(mae_mm)
     inside, excess = _sim_inside(r, margins, scenario.params)
     long_sc = scenario.with_horizon(round(LONG_FACTOR * scenario.horizon * scenario.fs) / scenario.fs)
-    rl = simulate(long_sc, ctrl, g, cfg.mode, "rk", substeps=cfg.substeps)
+    rl = simulate(long_sc, ctrl, g, check_cfg.mode, "rk", substeps=check_cfg.substeps)
     long_inside, long_excess = _sim_inside(rl, margins, scenario.params)
     passed = rel is not None and rel <= TRUST_RTOL and inside and long_inside
-    return {"integrator": "cvodes rtol=1e-10", "mae_mm": m, "status": r.status, "rel_diff": rel,
-            "inside_margins": inside, "worst_excess": excess if np.isfinite(excess) else None,
-            "long_horizon_s": long_sc.horizon, "long_status": rl.status, "long_inside_margins": long_inside,
-            "long_mae_mm": rl.metrics.mae_mm, "passed": bool(passed)}
+    out = {"integrator": "cvodes rtol=1e-10", "mae_mm": m, "status": r.status, "rel_diff": rel,
+           "inside_margins": inside, "worst_excess": excess if np.isfinite(excess) else None,
+           "long_horizon_s": long_sc.horizon, "long_substeps": check_cfg.substeps, "long_status": rl.status,
+           "long_inside_margins": long_inside, "long_mae_mm": rl.metrics.mae_mm}
+    if len(members) > 1:
+        maes, ins, _, _ = exact_members(check_cfg, members, gains, margins, compiled, executor)
+        worst = max((x for x in maes if x is not None), default=None)
+        known = worst is not None and worst_mae_mm is not None and None not in maes
+        wrel = abs(worst - worst_mae_mm) / worst_mae_mm if known else None
+        out.update(members_substeps=check_cfg.substeps, members_worst_mae_mm=worst, members_rel_diff=wrel,
+                   members_inside=bool(all(ins)))
+        passed = passed and wrel is not None and wrel <= TRUST_RTOL and all(ins)
+    out["passed"] = bool(passed)
+    return out
 
 
 @dataclass(frozen=True)
@@ -167,6 +184,8 @@ class TuneTask:
     compiled: bool = True
     ks_rho: float = KS_RHO
     x0: object = None
+    check_cfg: object = None
+    """The loop of the trust check's long horizon and (robust sets) member re-runs; default ``cfg``."""
 
     @property
     def robust(self) -> bool:
@@ -256,7 +275,7 @@ def _finish(task: TuneTask, outs, executor, say) -> TuneResult:
     flags = []
     best = None
     for a in sorted((a for a in answers if a.inside and a.certificate.converged), key=lambda a: a.score):
-        a.check = trust_check(cfg, members[0], a.gains, a.mae_mm, margins)
+        a.check = _trust(task, a, executor)
         if a.check["passed"]:
             best = a
             break
@@ -266,7 +285,7 @@ def _finish(task: TuneTask, outs, executor, say) -> TuneResult:
         flags.append(f"{label}: no answer was certified converged, inside the margins and trusted"
                      + (f" ({len(uncertified)} inside but not certified)" if uncertified else ""))
         for a in uncertified:  # report the best trusted one, marked as not converged
-            a.check = trust_check(cfg, members[0], a.gains, a.mae_mm, margins)
+            a.check = _trust(task, a, executor)
             if a.check["passed"]:
                 best = a
                 flags.append(f"{label}: reported run {a.run + 1}'s answer, NOT certified "
@@ -277,6 +296,12 @@ def _finish(task: TuneTask, outs, executor, say) -> TuneResult:
         agree = sum(1 for a in answers if a.inside and abs(a.score - best.score) <= AGREE_RTOL * best.score)
     return TuneResult(label, ctrl, space, margins, best, answers, granted, agree, flags,
                       busy + time.perf_counter() - t0)
+
+
+def _trust(task: TuneTask, a: Answer, executor) -> dict:
+    members = task.members if task.robust else ()
+    return trust_check(task.cfg, task.members[0], a.gains, a.mae_mm, task.margins, task.check_cfg, members,
+                       a.worst_mae_mm, task.compiled, executor)
 
 
 @dataclass(frozen=True)
@@ -336,7 +361,7 @@ def _robust_global(space, cfg, members, margins, r, seed, max_evals, compiled, e
     from it over all of them (worst member's fitness) with the other half."""
     ev0 = Evaluator(space, cfg, members[:1], margins, compiled, executor)
     g0 = global_run(ev0, r, seed, max(1, max_evals // 2), log=glog)
-    _, _, _, res = exact_members(space, cfg, members, space.gains(g0.best_u), margins, compiled, executor)
+    _, _, _, res = exact_members(cfg, members, space.gains(g0.best_u), margins, compiled, executor)
     fit = [fitness_of(res, k, members[k], margins) for k in range(len(members))]
     stress = sorted(range(1, len(members)), key=lambda k: (-fit[k], k))[:GLOBAL_STRESS]
     ev = Evaluator(space, cfg, (members[0],) + tuple(members[k] for k in stress), margins, compiled, executor)
@@ -355,7 +380,7 @@ def _refine(problem, g: GlobalRun, members, margins, max_iter, objective, compil
     if len(members) == 1:
         lr = local_solve(problem, u, [0], max_iter, "single")
         gains = space.gains(lr.u)
-        maes, inside, status, _ = exact_members(space, cfg, members, gains, margins, compiled, executor)
+        maes, inside, status, _ = exact_members(cfg, members, gains, margins, compiled, executor)
         say(f"[{label} {ctrl}] run {g.run + 1} local: {lr.iterations} SLSQP iterations, "
             f"{lr.certificate.reason} (KKT {lr.certificate.optimality:.2e}), exact MAE {_f(maes[0])} mm, "
             f"{status[0]}{'' if inside[0] else ' (outside the margins)'}")
@@ -372,7 +397,7 @@ def _refine(problem, g: GlobalRun, members, margins, max_iter, objective, compil
         total += lr.iterations
         u = lr.u
         gains = space.gains(u)
-        maes, inside, status, res = exact_members(space, cfg, members, gains, margins, compiled, executor)
+        maes, inside, status, res = exact_members(cfg, members, gains, margins, compiled, executor)
         t = float(np.max(lr.values.J)) if kind == "worst" else None
         worst = max(range(len(members)), key=lambda k: (maes[k] is not None, maes[k] or 0.0))
         bad = [k for k in range(len(members)) if not inside[k] and k not in active]
