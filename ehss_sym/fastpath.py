@@ -10,8 +10,8 @@ the tuning objective, with its forward sensitivities, into one SX Function ``fol
   gcc builds it into a shared object cached under ``cache_dir()`` keyed by the SHA-256 of the
   source, compiler and flags, so a second process pays no compile. Beside each ``.so`` a digest
   file (size, SHA-256 over key and bytes) is checked before every load: a truncated or foreign
-  kernel is rebuilt, never loaded. Builds lock the cache directory and publish by atomic rename
-  (safe for concurrent processes); stale temporaries of killed builds are removed.
+  kernel is rebuilt, never loaded. Builds lock their kernel (one lock file each) and publish by
+  atomic rename (safe for concurrent processes); stale temporaries of killed builds are removed.
 - fallback (no compiler, or ``compiled=False``): the same two Functions in CasADi's virtual
   machine, the loop as ``fold_step.mapaccum`` (said once on stderr, not an error).
 
@@ -195,17 +195,20 @@ def _clean_stale_temporaries(d: Path) -> None:
 
 
 class _CacheLock:
-    """Exclusive ``flock`` on the cache directory itself (no lock file): one build at a time."""
+    """Exclusive ``flock`` on the empty lock file ``.<kernel file>.lock`` next to it: one build of a
+    kernel at a time, while different kernels build side by side (a lock on the whole directory
+    serialised the tuner's kernel builds: 27 s for its nine, measured, on any number of workers). The
+    lock files stay (a lock file removed while another process waits on it would let two builds in)."""
 
-    def __init__(self, d: Path):
-        self.d, self.fd = d, None
+    def __init__(self, target: Path):
+        self.path, self.fd = target.with_name(f".{target.name}.lock"), None
 
     def __enter__(self):
         try:
             import fcntl
         except ImportError:
             return self
-        self.fd = os.open(self.d, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+        self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         fcntl.flock(self.fd, fcntl.LOCK_EX)
         return self
 
@@ -229,7 +232,7 @@ def build_shared(name: str, source: str, compiler: str | None = None) -> Path:
 
     A cached ``.so`` is used only if its digest file (size, SHA-256 over key and bytes, the key)
     matches; a damaged or foreign one is said once on stderr, removed and rebuilt. Builds hold an
-    exclusive lock on the cache directory and publish by atomic rename (digest file first, then the
+    exclusive lock on their kernel (``_CacheLock``) and publish by atomic rename (digest file first, then the
     ``.so``); stale temporaries of killed builds are removed.
     """
     compiler = compiler or find_compiler()
@@ -244,7 +247,7 @@ def build_shared(name: str, source: str, compiler: str | None = None) -> Path:
         return target
     import time
 
-    with _CacheLock(d):
+    with _CacheLock(target):
         if target.exists():
             problem = verify_cached(target, key)
             if problem is None:  # built by another process while we waited

@@ -120,7 +120,8 @@ def fresh(tmp_path, monkeypatch):
 @pytest.mark.skipif(not HAVE_CC, reason="no C compiler: nothing is compiled")
 def test_second_build_hits_the_disk_cache_and_writes_nothing_else(fresh):
     """First build compiles once into $EHSS_CACHE_DIR; a second (in-process cache cleared) loads the same
-    .so without compiling. Only the .so and its digest file are left in the cache, nothing in the cwd."""
+    .so without compiling. Only the .so, its digest file and its (empty) lock file are left in the cache,
+    nothing in the cwd."""
     cache, work = fresh
     sp = spec("pd", 0.01, kind="metrics")
     c0, h0 = STATS.compiles, STATS.cache_hits
@@ -130,10 +131,46 @@ def test_second_build_hits_the_disk_cache_and_writes_nothing_else(fresh):
     b = outputs(kernel(sp), PD_G)
     assert (STATS.compiles, STATS.cache_hits) == (c0 + 1, h0 + 1)
     np.testing.assert_array_equal(a[0], b[0])
-    files = sorted(p.name for p in cache.iterdir())
+    files = sorted(p.name for p in cache.iterdir() if not p.name.startswith("."))
     assert len(files) == 2 and files[0].endswith(".so") and files[0].startswith(sp.label), files
     assert files[1] == files[0] + ".sha256"  # the digest file checked before every load
+    hidden = [p for p in cache.iterdir() if p.name.startswith(".")]
+    assert [p.name for p in hidden] == [f".{files[0]}.lock"] and hidden[0].stat().st_size == 0
     assert list(work.iterdir()) == []
+
+
+@pytest.mark.skipif(not HAVE_CC, reason="no C compiler: nothing is compiled")
+def test_a_build_waits_for_its_own_kernel_only(fresh):
+    """While another process holds the build lock of kernel a, kernel b builds, and a waits until the lock
+    is released (then finds nothing built and builds it itself)."""
+    import subprocess
+    import sys
+    import threading
+
+    cache, _ = fresh
+    cache.mkdir()
+    cc = fastpath.find_compiler()
+    src = {n: f"int {n}_one(void) {{ return 1; }}\n" for n in ("ka", "kb")}
+    target_a = cache / f"ka-{fastpath.source_key(src['ka'], cc)[:24]}.so"
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import fcntl, os, sys, time\n"
+        f"fd = os.open({str(target_a.with_name('.' + target_a.name + '.lock'))!r}, os.O_RDWR | os.O_CREAT)\n"
+        "fcntl.flock(fd, fcntl.LOCK_EX)\nprint('held', flush=True)\nsys.stdin.read()\n")],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        done = {}
+        ta = threading.Thread(target=lambda: done.setdefault("a", fastpath.build_shared("ka", src["ka"], cc)))
+        ta.start()
+        b = fastpath.build_shared("kb", src["kb"], cc)  # not blocked by a's lock
+        assert b.is_file()
+        ta.join(timeout=2.0)
+        assert ta.is_alive() and "a" not in done  # a waits for its lock
+    finally:
+        holder.stdin.close()
+        holder.wait(timeout=30)
+    ta.join(timeout=60)
+    assert done["a"] == target_a and target_a.is_file()
 
 
 def test_no_compiler_falls_back_to_the_vm_and_says_so_once(fresh, monkeypatch, capsys):

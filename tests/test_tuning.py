@@ -273,3 +273,23 @@ def test_tuned_mae_never_below_the_stroke_bound(pd_run):
     assert _set(report, "pd", "tuned")["mae_mm"] >= bound
     assert not any("below the stroke bound" in f for f in report["flags"])
     assert np.isfinite(report["stroke_bound_mm"])
+
+
+def test_trust_check_reruns_every_member_with_the_check_loop_and_rejects_a_wrong_worst_case():
+    """A robust answer tuned with 2 RK4 steps is re-run with 8 on every member: the worst MAE it reports
+    is that of plain `simulate` runs of the members with 8 steps, and a claimed worst case 1 % off fails."""
+    from tuning.tuner import trust_check
+    from tuning.uncertainty import member
+
+    sc = Scenario(horizon=0.3)
+    members = (sc, member(sc, {"m": 8.4, "beta": 1.6e7}), member(sc, {"Ps": 1.8e6}))
+    gains = [20.0, 1.0]
+    margins = DesignMargins(0.05, 5.0)
+    maes = [simulate(m, "pd", {"Kp": 20.0, "Kd": 1.0}, integrator="rk", substeps=8).metrics.mae_mm for m in members]
+    cfg2, cfg8 = loop_config(sc, "pd", "sampled", "rk", 2), loop_config(sc, "pd", "sampled", "rk", 8)
+    ok = trust_check(cfg2, sc, gains, maes[0], margins, cfg8, members, max(maes))
+    assert ok["members_substeps"] == 8 and ok["members_inside"] and ok["long_substeps"] == 8
+    assert ok["members_worst_mae_mm"] == pytest.approx(max(maes), rel=1e-9)
+    assert ok["passed"], ok
+    wrong = trust_check(cfg2, sc, gains, maes[0], margins, cfg8, members, 1.01 * max(maes))
+    assert wrong["members_rel_diff"] == pytest.approx(1 - 1 / 1.01, rel=1e-6) and not wrong["passed"]

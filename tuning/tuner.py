@@ -226,10 +226,10 @@ def tune_many(tasks, executor=None, log=None) -> list[TuneResult]:
     jobs = [(t, j) for t, task in enumerate(tasks) for j in task.jobs()]
     with threadpool_limits(limits=1):
         if len(jobs) > 1 and getattr(executor, "workers", 1) > 1:
-            # runs in parallel, each one serial inside; the kernels are built here first, so the
-            # workers load them from the disk cache instead of compiling them twice
-            for task in tasks:
-                _prebuild(task)
+            # runs in parallel, each one serial inside; the kernels are built first (side by side, the
+            # C compiles being independent), so the runs load them from the disk cache instead of
+            # compiling one twice
+            executor.map(_prebuild, _build_items(tasks))
             order = sorted(range(len(jobs)), key=lambda k: (-_job_weight(jobs[k][1]), k))
             task_log = log if isinstance(log, PrintLog) else None
             done = executor.map(run_job, [(jobs[k][1], task_log) for k in order])
@@ -312,9 +312,25 @@ class RunJob:
     run: int
 
 
-def _prebuild(t: TuneTask) -> None:
-    """Build (or load) the kernels a task's runs use, in this process, before the runs fan out."""
-    DesignProblem(t.space, t.cfg, t.members, t.margins, t.ks_rho, t.compiled).build()
+def _build_items(tasks) -> list[tuple[str, TuneTask]]:
+    """The kernels the tasks' runs use, as items of ``_prebuild``: each task's two objective kernels,
+    and the batch kernels of each distinct loop once (sets of one controller share them)."""
+    items, seen = [], set()
+    for t in tasks:
+        items.append(("problem", t))
+        key = (t.cfg, len(t.members) > 1)
+        if key not in seen:
+            seen.add(key)
+            items.append(("batch", t))
+    return items
+
+
+def _prebuild(item: tuple[str, TuneTask]) -> None:
+    """Executor task: build (or load) one item of ``_build_items`` into the disk cache."""
+    what, t = item
+    if what == "problem":
+        DesignProblem(t.space, t.cfg, t.members, t.margins, t.ks_rho, t.compiled).build()
+        return
     u = np.full(t.space.n, 0.5)
     Evaluator(t.space, t.cfg, t.members[:2], t.margins, t.compiled)(u)
 
