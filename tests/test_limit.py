@@ -169,3 +169,54 @@ def test_command_writes_limit_json(tmp_path):
             assert key in e
         assert len(e["current"]) == 30 and e["fs"] == 1000.0
         assert set(e["solver"]) >= {"status", "iterations", "wall_time_s"}
+
+
+def _tuned_file(tmp_path) -> str:
+    """A tuned_gains.json with a PD and an ADRC set (the Table II ADRC: its run stops, the rest is held)."""
+    sets = [{"controller": "pd", "label": "tuned", "gains": TUNED_PD, "mae_mm": None, "status": "ok"},
+            {"controller": "adrc", "label": "tuned", "gains": {"b0": 1.0, "k1": 190.6, "k2": 12.59, "beta1": 11.3,
+                                                               "beta2": 20.0, "beta3": 0.58, "Kp": 84620.0,
+                                                               "Kd": 559.2},
+             "mae_mm": None, "status": "ok"}]
+    path = tmp_path / "tuned.json"
+    path.write_text(json.dumps({"settings": {"scenario": "paper", "horizon_s": 5.0}, "gain_sets": sets}))
+    return str(path)
+
+
+def test_every_warm_start_is_solved_and_the_best_verified_one_is_kept_on_any_number_of_workers(tmp_path):
+    """Two warm starts (PD and ADRC trajectories) on 30 ms: both are listed with their own warm-start MAE,
+    the kept answer is the verified one with the lowest CVODES MAE, and 1 or 2 workers give the same file
+    (wall times aside)."""
+    tuned = _tuned_file(tmp_path)
+    docs = []
+    for workers in ("1", "2"):
+        out = tmp_path / f"w{workers}"
+        out.mkdir()
+        assert limit.main(["--out", str(out), "--horizon", "0.03", "--max-iter", "60", "--quiet", "--no-figure",
+                           "--tuned", tuned, "--warm", "pd/tuned,adrc/tuned,adrc/missing",
+                           "--workers", workers]) == 0
+        docs.append(json.loads((out / "limit.json").read_text()))
+    for d in docs:
+        for name, e in d["profiles"].items():
+            starts = e["warm_starts"]
+            assert [(w["controller"], w["label"]) for w in starts] == [("pd", "tuned"), ("adrc", "tuned")]
+            # the warm-start trajectories' own MAE over the 30 ms, by plain simulate
+            for w, ctrl in zip(starts, ("pd", "adrc")):
+                g = TUNED_PD if ctrl == "pd" else json.loads(open(tuned).read())["gain_sets"][1]["gains"]
+                r = simulate(preset("paper").with_horizon(0.03), ctrl, g, integrator="rk", substeps=8)
+                assert w["warm_mae_mm"] == pytest.approx(r.metrics.mae_mm, rel=1e-9)
+            verified = [w["verified_mae_mm"] for w in starts if w["status"] == "verified"]
+            assert verified and e["status"] == "verified" and e["verified_mae_mm"] == min(verified), name
+
+    def strip(x):
+        if isinstance(x, dict):
+            return {k: strip(v) for k, v in x.items() if k not in ("wall_time_s", "command")}
+        return [strip(v) for v in x] if isinstance(x, list) else x
+
+    assert strip(docs[0]) == strip(docs[1])
+
+
+def test_bad_warm_start_name_exits_2_and_writes_nothing(tmp_path, capsys):
+    assert limit.main(["--out", str(tmp_path), "--warm", "pid/tuned", "--quiet"]) == 2
+    assert "--warm" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []

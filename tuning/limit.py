@@ -2,11 +2,16 @@
 
 For each design profile (``paper``: the validity domain only; ``practical``: 5 % pressure and 5 mm
 stroke margins; or the margins given by options) the open-loop optimal control problem of
-``tuning.ocp`` is solved over the held currents, warm-started from the tuned PD trajectory
-(``tuned_gains.json``, label ``tuned``; PD Kp = 47.7, Kd = 14.7 if missing), and its optimal current
-is re-simulated with CVODES at rtol 1e-10 on the exact plant. The reported limit is the re-simulated
-MAE; it counts (status ``verified``) only if that run stays inside the domain and the margins and
-agrees with the NLP's MAE to 0.5 %. Writes ``limit.json`` and ``figures/limit.png`` to ``--out``.
+``tuning.ocp`` is solved over the held currents from several warm starts (``--warm``: the
+trajectories of gain sets of ``tuned_gains.json``, by default the tuned PD and the two nominal
+ADRC sets; PD Kp = 47.7, Kd = 14.7 if none is there), and each optimal current is re-simulated with
+CVODES at rtol 1e-10 on the exact plant. IPOPT does not converge on the paper scenario in the
+default budget, and where it stops depends on the warm start (measured: 45.0 and 56.7 mm from two PD
+sets 0.2 % apart), so the best verified answer over the warm starts is kept and every one is listed.
+The reported limit is the re-simulated MAE; it counts (status ``verified``) only if that run stays
+inside the domain and the margins and agrees with the NLP's MAE to 0.5 %. The warm starts run side by
+side (``--workers``); the answer does not depend on how many. Writes ``limit.json`` and
+``figures/limit.png`` to ``--out``.
 
 Exit status: 0 done (whatever the verification says: the JSON says it); 2 bad input (one line,
 nothing written); 1 internal failure; 130 interrupted.
@@ -46,6 +51,8 @@ DEFAULT_CURRENT_CAP = 100.0
 hundreds of A and fails; the tuned PD peaks at 73 A. The JSON says whether it is active."""
 DEFAULT_MAX_ITER = 300
 DEFAULT_ROUNDS = 2
+DEFAULT_WARM = ("pd/tuned", "adrc/tuned", "adrc/tuned_b0")
+"""Warm starts (``controller/label`` of tuned_gains.json) tried for every profile."""
 
 
 def build_parser() -> OneLineArgumentParser:
@@ -70,6 +77,11 @@ def build_parser() -> OneLineArgumentParser:
                         f"(default {DEFAULT_ROUNDS})")
     p.add_argument("--tuned", default=None, metavar="FILE",
                    help="tuned_gains.json for the warm start and the ratios (default: OUT/tuned_gains.json)")
+    p.add_argument("--warm", default=",".join(DEFAULT_WARM), metavar="CTRL/LABEL,...",
+                   help=f"gain sets of the tuned gains file whose trajectories warm-start IPOPT, the best verified "
+                        f"answer kept (default {','.join(DEFAULT_WARM)}; missing ones are skipped)")
+    p.add_argument("--workers", type=_positive_int, default=None, metavar="N",
+                   help="warm starts solved side by side in N processes (default: all cores)")
     p.add_argument("--no-figure", action="store_true", help="do not draw figures/limit.png")
     p.add_argument("--out", default="results", metavar="DIR", help="output directory (default: results/)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
@@ -111,11 +123,25 @@ def gain_set_entries(tuned: dict | None) -> list[dict]:
             for s in tuned.get("gain_sets", [])]
 
 
-def warm_start_gains(tuned: dict | None) -> dict:
-    for s in gain_set_entries(tuned):
-        if s["controller"] == "pd" and s["label"] == "tuned":
-            return dict(s["gains"])
-    return dict(FALLBACK_PD)
+def parse_warm(text: str) -> list[tuple[str, str]]:
+    """``--warm``: comma-separated ``controller/label`` names."""
+    out = []
+    for item in (t.strip() for t in text.split(",")):
+        ctrl, _, label = item.partition("/")
+        if ctrl not in ("pd", "adrc") or not label:
+            raise InputError(f"--warm: {item!r} is not CONTROLLER/LABEL with CONTROLLER pd or adrc "
+                             "(e.g. pd/tuned,adrc/tuned_b0)")
+        out.append((ctrl, label))
+    return out
+
+
+def warm_starts(tuned: dict | None, names: list[tuple[str, str]]) -> list[dict]:
+    """The named gain sets of ``tuned`` (controller, label, gains) in the order given; the fallback PD
+    if none of them is there."""
+    sets = {(s["controller"], s["label"]): s for s in gain_set_entries(tuned)}
+    found = [{"controller": c, "label": lab, "gains": dict(sets[(c, lab)]["gains"])} for c, lab in names
+             if (c, lab) in sets]
+    return found or [{"controller": "pd", "label": "fallback", "gains": dict(FALLBACK_PD)}]
 
 
 def nlp_margins(m: DesignMargins) -> tuple[DesignMargins, bool]:
@@ -142,15 +168,18 @@ def round_entry(res: OCPResult, check, reasons: list) -> dict:
             "mae_mm": res.mae_mm, "verified_mae_mm": check.mae_mm, "verified": not reasons}
 
 
-def solve_profile(sc: Scenario, margins: DesignMargins, pd_gains: dict, settings: OCPSettings, log,
+def solve_profile(sc: Scenario, margins: DesignMargins, start: dict, settings: OCPSettings, log,
                   rounds: int = 1) -> tuple[dict, OCPResult, object]:
-    """Solve, then (up to ``rounds`` - 1 times, while IPOPT has not converged) continue from the last
-    point with its multipliers; every round is re-simulated with CVODES and judged, and the best verified
-    round is kept (else the lowest NLP MAE, reported ``not_verified``)."""
+    """From the trajectory of the gain set ``start`` (controller, label, gains): solve, then (up to
+    ``rounds`` - 1 times, while IPOPT has not converged) continue from the last point with its
+    multipliers; every round is re-simulated with CVODES and judged, and the best verified round is
+    kept (else the lowest NLP MAE, reported ``not_verified``)."""
     m_nlp, capped = nlp_margins(margins)
-    warm = simulate(sc, "pd", pd_gains, integrator="rk", substeps=settings.substeps)
+    ctrl, gains = start["controller"], start["gains"]
+    warm = simulate(sc, ctrl, gains, integrator="rk", substeps=settings.substeps)
     if warm.domain.stop_index is not None:
-        log(f"  warm start PD stops at {warm.domain.stop_time_s} s ({warm.status}); the rest is held")
+        log(f"  warm start {ctrl} {start['label']} stops at {warm.domain.stop_time_s} s ({warm.status}); "
+            "the rest is held")
     WX = np.column_stack([warm.y, warm.v, warm.P1, warm.P2])
     cur = np.zeros(sc.n_samples)
     cur[: len(warm.current)] = np.clip(warm.current, -m_nlp.current_limit, m_nlp.current_limit)
@@ -198,10 +227,37 @@ def solve_profile(sc: Scenario, margins: DesignMargins, pd_gains: dict, settings
         "horizon_s": sc.horizon,
         "fs": sc.fs,
         "max_abs_current_a": float(np.max(np.abs(res.current))),
-        "warm_start": {"controller": "pd", "gains": pd_gains, "mae_mm": warm.metrics.mae_mm, "status": warm.status},
+        "warm_start": {"controller": ctrl, "label": start["label"], "gains": gains, "mae_mm": warm.metrics.mae_mm,
+                       "status": warm.status},
         "current": [float(x) for x in res.current],
     }
     return entry, res, check
+
+
+def _solve_item(item) -> tuple[dict, OCPResult, object]:
+    """Executor task: one profile from one warm start (BLAS held to one thread: same numbers anywhere)."""
+    from threadpoolctl import threadpool_limits
+
+    sc, name, margins, start, settings, rounds, log = item
+    say = log or (lambda msg: None)
+    tag = f"[{name} from {start['controller']}/{start['label']}]"
+    with threadpool_limits(limits=1):
+        return solve_profile(sc, margins, start, settings, lambda msg: say(f"{tag} {msg.strip()}"), rounds)
+
+
+def _rank(out) -> tuple:
+    """Verified answers first, the lowest re-simulated MAE first; then the lowest NLP MAE."""
+    entry = out[0]
+    if entry["status"] == "verified":
+        return (0, entry["verified_mae_mm"])
+    return (1, entry["mae_mm"])
+
+
+def _start_summary(entry: dict) -> dict:
+    w = entry["warm_start"]
+    return {"controller": w["controller"], "label": w["label"], "warm_mae_mm": w["mae_mm"],
+            "mae_mm": entry["mae_mm"], "verified_mae_mm": entry["verified_mae_mm"], "status": entry["status"],
+            "ipopt_status": entry["solver"]["status"], "iterations": entry["solver"]["iterations"]}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -224,16 +280,30 @@ def main(argv: list[str] | None = None) -> int:
             if sc.has_chambers:
                 m.stroke_limit(sc.params)
         tuned = read_tuned(args.tuned or os.path.join(args.out, "tuned_gains.json"))
-        pd_gains = warm_start_gains(tuned)
-        make_gains("pd", pd_gains)
+        starts = warm_starts(tuned, parse_warm(args.warm))
+        for st in starts:
+            make_gains(st["controller"], st["gains"])
         settings = OCPSettings(max_iter=args.max_iter)
+        from ehss_sym.executor import get_executor
+
+        executor = get_executor(args.workers)
         t0 = time.perf_counter()
         out_profiles, results = {}, {}
-        for name, m in profiles.items():
-            log(f"profile '{name}' ({m.as_dict()}), scenario '{sc.name}', horizon {sc.horizon:g} s")
-            entry, res, check = solve_profile(sc, m, pd_gains, settings, log, args.rounds)
+        items = [(name, k) for name in profiles for k in range(len(starts))]
+        for name in profiles:
+            log(f"profile '{name}' ({profiles[name].as_dict()}), scenario '{sc.name}', horizon {sc.horizon:g} s, "
+                f"warm starts {', '.join(st['controller'] + '/' + st['label'] for st in starts)}")
+        task_log = log if isinstance(log, PrintLog) and not args.quiet else None
+        solved = executor.map(_solve_item, [(sc, n, profiles[n], starts[k], settings, args.rounds, task_log)
+                                            for n, k in items])
+        for name in profiles:
+            tried = [out for (n, _), out in zip(items, solved) if n == name]
+            entry, res, check = min(tried, key=_rank)
+            entry["warm_starts"] = [_start_summary(e) for e, _, _ in tried]
+            log(f"profile '{name}': kept the answer from {entry['warm_start']['controller']}/"
+                f"{entry['warm_start']['label']}: CVODES {entry['verified_mae_mm']} mm, {entry['status']}")
             out_profiles[name] = entry
-            results[name] = (res, check, m)
+            results[name] = (res, check, profiles[name])
         sets = gain_set_entries(tuned)
         same = tuned is not None and tuned.get("settings", {}).get("horizon_s") == sc.horizon and \
             tuned.get("settings", {}).get("scenario") == sc.name

@@ -33,7 +33,7 @@ def limit_section(out: str, gain_sets: dict, horizon: float) -> dict:
     same = lim.get("scenario") == "paper" and lim.get("horizon_s") == horizon
     profiles = {name: {k: e.get(k) for k in ("mae_mm", "verified_mae_mm", "status", "reason", "solver", "margins",
                                             "horizon_s", "nlp_current_cap_a", "current_cap_active_samples",
-                                            "active_samples", "max_abs_current_a")}
+                                            "active_samples", "max_abs_current_a", "warm_starts")}
                 for name, e in lim["profiles"].items()}
     ratios = {}
     for gname, g in gain_sets.items():
@@ -95,6 +95,13 @@ def _f(x, spec=".4g") -> str:
     return "n/a" if x is None else format(x, spec)
 
 
+def _warm_list(starts) -> str:
+    """'pd/tuned 45.01 mm (verified), ...' from a profile's ``warm_starts``."""
+    if not starts:
+        return "the tuned PD loop"
+    return ", ".join(f"{w['controller']}/{w['label']} {_f(w['verified_mae_mm'])} mm ({w['status']})" for w in starts)
+
+
 def render(v: dict) -> list[str]:
     """Markdown lines of the three sections."""
     L = ["## The limit of the plant", ""]
@@ -111,7 +118,8 @@ def render(v: dict) -> list[str]:
             L += [f"IPOPT did not converge for {', '.join(unconverged)}: there the verified MAE is an upper bound on "
                   "the limit (a trajectory that stays inside the domain and the margins), not the limit itself, and "
                   "MAE / limit understates how far a controller is from it. The bound depends on the warm start "
-                  "(the tuned PD loop) and tightens with more rounds (`--rounds`).", ""]
+                  "(the best verified one of those listed below is kept) and tightens with more rounds (`--rounds`).",
+                  ""]
         L += [
               "| profile | margins | NLP MAE [mm] | verified MAE [mm] | status | IPOPT | iterations | wall [s] | max |i| [A] |",
               "|---|---|---|---|---|---|---|---|---|"]
@@ -120,7 +128,8 @@ def render(v: dict) -> list[str]:
             L.append(f"| {name} | {p['margins']} | {_f(p['mae_mm'])} | {_f(p['verified_mae_mm'])} | {p['status']} "
                      f"| {s['status']} | {s['iterations']} | {s['wall_time_s']} | {_f(p['max_abs_current_a'])} |")
         L += [""] + [f"- {name}: {p['reason']}; NLP current cap {p['nlp_current_cap_a']} A "
-                     f"(active at {p['current_cap_active_samples']} samples)" for name, p in lim["profiles"].items()]
+                     f"(active at {p['current_cap_active_samples']} samples); warm starts: "
+                     + _warm_list(p.get("warm_starts")) for name, p in lim["profiles"].items()]
         if lim["comparable"]:
             L += ["", "| gain set | " + " | ".join(f"MAE / limit ({n})" for n in lim["profiles"]) + " |",
                   "|---|" + "---|" * len(lim["profiles"])]
