@@ -318,7 +318,7 @@ def _build_items(tasks) -> list[tuple[str, TuneTask]]:
     items, seen = [], set()
     for t in tasks:
         items.append(("problem", t))
-        key = (t.cfg, len(t.members) > 1)
+        key = (t.cfg, t.robust)
         if key not in seen:
             seen.add(key)
             items.append(("batch", t))
