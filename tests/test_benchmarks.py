@@ -34,6 +34,6 @@ def test_open_loop_row_converges_to_cvodes_with_the_steps():
     row = open_loop_row(sc, cur)
     d = row["rel_diff"]
     assert row["status"] == "ok" and row["valid_samples"] == sc.n_samples
-    assert d["rk1"] > 1e-10 > 1e-11 > d["rk8"]
+    assert d["rk1"] > 1e-10 and d["rk8"] < 1e-11
     assert d["adaptive_1e-08"] < 1e-10
     assert row["cvodes_1e-10_rel_diff"] < 1e-9
