@@ -86,6 +86,23 @@ def test_a_point_perturbed_from_the_optimum_is_not_converged():
     assert not infeasible.converged and infeasible.reason == "infeasible"
 
 
+@pytest.mark.parametrize("delta", [1e-3, 1e-5])
+def test_a_constraint_short_of_its_bound_carries_its_multiplier_at_the_price_of_its_slack(delta):
+    """Point on the ray of the optimum where the constraint keeps a slack delta (c + BACKOFF = -delta):
+    grad J = -g (1, 1), g = 20 + 50 (BACKOFF + delta). The best multiplier trades stationarity against
+    the gap: max(g - lambda, lambda delta) is least at lambda = g / (1 + delta), so by hand the residual is
+    g delta / ((1 + delta) J), J = 100 + 100 (0.2 + (BACKOFF + delta) / 2)^2 (the box bounds, 0.4 and more
+    away, cost more). 1.9e-4 for delta = 1e-3: not converged; 1.9e-6 for 1e-5: converged."""
+    prob = QuadraticProblem([(0.8, 0.6)], 1.0)
+    s = (BACKOFF + delta) / 2
+    cert = certificate(prob, np.array([0.6 - s, 0.4 - s]), [0])
+    g = 20 + 100 * s
+    J = 100 + 100 * (0.2 + s) ** 2
+    assert cert.optimality == pytest.approx(g * delta / ((1 + delta) * J), rel=1e-6)
+    assert cert.converged == (delta < KKT_TOL)
+    assert len(cert.active) == 1 and cert.active[0].endswith("[0]")  # the constraint, no bound
+
+
 def test_optimum_on_a_box_bound_is_certified_with_the_bound_active():
     """min 50|u - (1.3, 0.2)|^2 over the unit box, constraint inactive (b = 5): u* = (1, 0.2)."""
     prob = QuadraticProblem([(1.3, 0.2)], 5.0)

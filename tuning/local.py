@@ -9,10 +9,17 @@ objective) shrinks the box by 4, an answer on the trust-box edge moves and grows
 iteration limit counts SLSQP iterations over all calls and is never exceeded.
 
 ``certificate`` is computed from the derivatives alone, independently of SLSQP's own verdict: the
-multipliers of the near-active constraints and bounds by non-negative least squares, then the
-relative KKT residual ||grad f + A^T lambda||_inf / max(1, |f|) (with complementarity
-lambda_i |c_i| in the same scale) in unit-box coordinates. ``converged`` needs it below
-``KKT_TOL``, feasibility within ``FEAS_TOL`` and no trust-box bound active.
+relative KKT residual max(||grad f + A^T lambda||_inf, sum_i lambda_i |c_i|) / max(1, |f|) in
+unit-box coordinates, minimised over all multipliers lambda >= 0 of every constraint and bound by
+one LP (``kkt_residual``). ``converged`` needs it below ``KKT_TOL``, feasibility within ``FEAS_TOL``
+and no trust-box bound active.
+
+Until this measure, the multipliers came from non-negative least squares over the constraints within
+``ACTIVE_TOL`` of their bounds, with the largest lambda_i |c_i| as complementarity. That is an upper
+bound that hangs on the cut: the second robust ADRC answer of the paper scenario (212.42 mm) read
+7.8e-4 with the cut at 1e-4, 1.7e-4 at 3e-3, 6.8e-5 at 1e-2, because a member constraint 3e-4 from
+its bound carries a multiplier. The LP reads 1.5e-5 there, with the gap summed (stricter than the
+largest term).
 """
 from __future__ import annotations
 
@@ -41,7 +48,7 @@ FEAS_TOL = 1e-6
 """Largest value of a solved constraint c + BACKOFF of a converged answer (normalised): SLSQP meets its
 constraints to about 1e-7 here, and 1e-6 keeps every answer 99 % of BACKOFF inside the true bound."""
 ACTIVE_TOL = 1e-4
-"""A constraint (or bound, or epigraph row) within this of its limit enters the KKT system."""
+"""A constraint (or bound) within this of its limit is near-active for ``descent_probe``'s tangent space."""
 TRUST0 = 0.02
 """Initial trust box half-width (fraction of the unit box)."""
 CALL_ITER = 200
@@ -272,13 +279,36 @@ def descent_probe(problem: DesignProblem, u, member: int = 0) -> dict:
             "best_step": best_step, "edge_step": edge}
 
 
+def kkt_residual(grad, A, slack, row_scale, gap_scale: float) -> tuple[float, np.ndarray]:
+    """The relative KKT residual of a point and its best multipliers (module docstring), by one LP.
+
+    ``grad`` is the objective's gradient, the columns of ``A`` the gradients of every constraint and
+    bound written as c <= 0, ``slack`` their |c| at the point. Returns
+        r = min over lambda >= 0 of max(max_j |grad + A lambda|_j / row_scale_j, sum_i lambda_i slack_i / gap_scale)
+    and the minimising lambda (HiGHS). The sum is the complementarity gap: the first-order fall of the
+    objective that using up the slack of the constraints that carry multipliers could buy. No
+    constraint is left out, so r does not hang on a cut between active and inactive constraints; one
+    far from its bound can only carry a multiplier that its slack makes expensive."""
+    N, m = A.shape
+    # variables (lambda_1..m, r); minimise r
+    cost = np.zeros(m + 1)
+    cost[-1] = 1.0
+    w = -np.asarray(row_scale, float)[:, None]
+    rows = np.vstack([np.hstack([A, w]), np.hstack([-A, w]), np.append(slack, -gap_scale)[None, :]])
+    rhs = np.concatenate([-grad, grad, [0.0]])
+    res = so.linprog(cost, A_ub=rows, b_ub=rhs, bounds=[(0.0, None)] * (m + 1), method="highs")
+    if res.status != 0:
+        return float("inf"), np.zeros(m)
+    return float(res.x[-1]), np.asarray(res.x[:m])
+
+
 def certificate(problem: DesignProblem, u, members=(0,), iterations: int = 0, trust=None,
                 tolerance: float = KKT_TOL, kind: str | None = None) -> Certificate:
     """First-order optimality of u (module docstring), from fresh exact derivatives."""
     members = list(members)
     n = problem.space.n
     v = problem.member_values(np.asarray(u, float), members)
-    method = "SLSQP (exact forward-sensitivity gradients), KKT by NNLS multipliers"
+    method = "SLSQP (exact forward-sensitivity gradients), KKT residual by LP over all multipliers"
     if not v.finite:
         return Certificate(False, float("inf"), tolerance, float("inf"), [], method, iterations,
                            "non-finite evaluation")
@@ -287,38 +317,30 @@ def certificate(problem: DesignProblem, u, members=(0,), iterations: int = 0, tr
     t = _objective_value(v, kind)
     scale = max(1.0, abs(t))
     names = problem.active_rows
-    rows, labels, slack = [], [], []
+    cols, labels, slack = [], [], []
     from .problem import QUANTITIES
 
     for mi, m in enumerate(members):
         for r, q in enumerate(names):
-            c = float(v.c[mi, r]) + BACKOFF
-            if c >= -ACTIVE_TOL:
-                g = v.dc[mi, r]
-                rows.append(np.append(g, 0.0) if epigraph else g)
-                labels.append(f"{QUANTITIES[q]}[{m}]")
-                slack.append(abs(c))
-        if epigraph and v.J[mi] >= t - ACTIVE_TOL * scale:
-            rows.append(np.append(v.dJ[mi], -1.0))
+            g = v.dc[mi, r]
+            cols.append(np.append(g, 0.0) if epigraph else g)
+            labels.append(f"{QUANTITIES[q]}[{m}]")
+            slack.append(abs(float(v.c[mi, r]) + BACKOFF))
+        if epigraph:
+            cols.append(np.append(v.dJ[mi], -1.0))
             labels.append(f"J[{m}]")
-            slack.append(abs(t - v.J[mi]) / scale)
+            slack.append(abs(t - float(v.J[mi])))
     for k in range(n):
         for side, lim, sign in (("lower", 0.0, -1.0), ("upper", 1.0, 1.0)):
-            if abs(u[k] - lim) <= 1e-9:
-                e = np.zeros(n + 1 if epigraph else n)
-                e[k] = sign
-                rows.append(e)
-                labels.append(f"{problem.space.free[k]} {side} bound")
-                slack.append(0.0)
+            e = np.zeros(n + 1 if epigraph else n)
+            e[k] = sign
+            cols.append(e)
+            labels.append(f"{problem.space.free[k]} {side} bound")
+            slack.append(abs(float(u[k]) - lim))
     grad = np.append(np.zeros(n), 1.0) if epigraph else np.mean(v.dJ, axis=0)
-    if rows:
-        A = np.array(rows).T
-        lam, _ = so.nnls(A, -grad)
-        resid = grad + A @ lam
-        comp = max((lam[i] * slack[i] for i in range(len(lam))), default=0.0) / scale
-    else:
-        lam, resid, comp = np.zeros(0), grad, 0.0
-    opt = float(max(np.max(np.abs(resid[:n] if not epigraph else resid)) / scale, comp))
+    # stationarity in u is in mm per unit box, relative to the objective; in t (epigraph) it is 1 - sum lambda_J
+    row_scale = np.append(np.full(n, scale), 1.0) if epigraph else np.full(n, scale)
+    opt, lam = kkt_residual(grad, np.array(cols).T, np.array(slack), row_scale, scale)
     feas = float(np.max(v.c)) + BACKOFF
     active = [labels[i] for i in range(len(lam)) if lam[i] > 0]
     trust_active = False
