@@ -39,11 +39,12 @@ fell over it (PD stopped at its iteration limit in 3 of 4 runs); at 1e-4 it stay
 objective gives up about 1e-3 mm."""
 KKT_TOL = 1e-4
 """Relative KKT residual of a converged answer. In unit-box coordinates: moving any gain by 1 % of its
-log-box changes the surrogate by less than 1e-6 of its value to first order, far below the 0.5 %
+log-box changes the Lagrangian by less than 1e-6 of the objective to first order, and the slack left
+to the constraints that carry multipliers is worth less than 1e-4 of it; far below the 0.5 %
 agreement asked of independent runs and the 1e-4 integrator check of the winner. Tighter is not
 reachable reliably: the discretised loop is only piecewise smooth (the valve switches radicands when a
 held current changes sign, R3), so the exact gradient jumps between neighbouring points; SLSQP's
-answers on the paper scenario end between 1e-10 and 3e-5."""
+certified answers on the paper scenario end between 0 and 2e-5 (``kkt_residual``)."""
 FEAS_TOL = 1e-6
 """Largest value of a solved constraint c + BACKOFF of a converged answer (normalised): SLSQP meets its
 constraints to about 1e-7 here, and 1e-6 keeps every answer 99 % of BACKOFF inside the true bound."""
@@ -71,6 +72,8 @@ class Certificate:
     feasibility: float
     """Largest solved constraint value c + BACKOFF (normalised; <= FEAS_TOL feasible)."""
     active: list[str]
+    """The constraints and bounds that carry a multiplier in ``kkt_residual``'s LP (at a point that is not
+    converged these may include bounds far from the point: a multiplier bought at the price of its slack)."""
     method: str
     iterations: int
     reason: str
