@@ -301,3 +301,45 @@ def test_verify_runs_give_the_same_bytes_though_each_uses_its_own_temporary_gain
     assert "/tmp" not in first["settings"]["gains_file"] and "ehss_verify_mc" not in files1["robustness.md"].decode()
     for name in ("robustness.json", "robustness.md", "robustness_runs.csv"):
         assert files1[name] == files2[name], name
+
+
+MOVE_TOML = """preset = "paper"
+horizon = {horizon}
+reference = {{ kind = "point-to-point", distance = {d}, duration = {T}, time = 0.5 }}
+"""
+
+
+def test_other_references_match_direct_simulations_of_the_moves(tmp_path):
+    """Each move row against ``simulate`` on a scenario written here as a TOML file (the moves of
+    ``robustness.MOVES``, 1.5 s: every move ends and holds), judged from the simulated arrays; and the
+    sine row at 0.6 m. Stroke margin 100 mm, pressure margin 0.05: the rows mix ok and failures."""
+    import dataclasses
+
+    from ehss_sym.margins import DesignMargins
+    from ehss_sym.scenario import load_scenario, preset
+
+    horizon = 1.5
+    base = dataclasses.replace(preset("paper"), horizon=horizon)
+    rows = robustness.reference_checks(base, GAIN_SETS, DesignMargins(0.05, 100.0), substeps=SUBSTEPS)
+    assert len(rows) == len(GAIN_SETS) * (len(robustness.MOVES) + 1)
+    truths = []
+    for d, T in robustness.MOVES:
+        path = tmp_path / f"move_{d}_{T}.toml"
+        path.write_text(MOVE_TOML.format(horizon=horizon, d=d, T=T))
+        truths.append((f"move {d:+g} m in {T:g} s, hold", load_scenario(str(path))))
+    truths.append(("sine 0.6 m", dataclasses.replace(base, yd_amplitude=0.6)))
+    Pr, Ps = 0.5e5, 2e6                                   # Table I
+    lo, hi = Pr + 0.05 * (Ps - Pr), Ps - 0.05 * (Ps - Pr)
+    stroke = 1.15e-4 / 1.77e-4 - 0.1
+    for name, sc in truths:
+        for s in GAIN_SETS:
+            r = simulate(sc, s["controller"], s["gains"], integrator="rk", substeps=SUBSTEPS)
+            held = (min(r.P1.min(), r.P2.min()) >= lo and max(r.P1.max(), r.P2.max()) <= hi
+                    and np.abs(r.y).max() <= stroke)
+            mine = [x for x in rows if (x["reference"], x["controller"], x["label"]) ==
+                    (name, s["controller"], s["label"])]
+            assert len(mine) == 1, (name, s["label"])
+            assert mine[0]["status"] == r.status
+            assert mine[0]["ok"] == bool(r.status == "ok" and held), (name, s["label"])
+            assert mine[0]["mae_mm"] == pytest.approx(r.metrics.mae_mm, rel=1e-9)
+    assert any(x["ok"] for x in rows) and not all(x["ok"] for x in rows)

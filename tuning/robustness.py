@@ -39,6 +39,7 @@ import os
 import platform
 import sys
 import time
+import dataclasses
 from dataclasses import dataclass
 
 import casadi
@@ -55,6 +56,7 @@ from ehss_sym.gains import CONTROLLERS, gains_dict, gains_vector, make_gains
 from ehss_sym.margins import DesignMargins
 from ehss_sym.overrides import apply_overrides, parse_overrides
 from ehss_sym.progress import PrintLog
+from ehss_sym.reference import SINE, PointToPointReference
 from ehss_sym.scenario import PRESETS, Scenario, load_scenario
 from ehss_sym.simulation import loop_config
 
@@ -76,25 +78,6 @@ OUTPUT_FILES: tuple[str, ...] = ("robustness.json", "robustness.md", "robustness
 STATUS_ORDER: tuple[str, ...] = ("ok", "left_domain", "invalid", "diverged")
 SEVERITY = {"diverged": 4, "invalid": 3, "left_domain": 2}
 """Worst-sample ranking: diverged > invalid > left_domain > margins violated (1) > ok (0), then MAE."""
-
-
-# --------------------------------------------------------------------------- output writer
-def _write_output_set_local(out_dir, files: dict) -> list[str]:
-    """LOCAL STAND-IN for ``ehss_sym.io.write_output_set`` (same signature; swap when it lands).
-
-    Writes every file of ``files`` (path relative to ``out_dir`` -> text or bytes) atomically,
-    creating sub-directories; returns the paths written, in the order given.
-    """
-    paths = []
-    for rel, data in files.items():
-        path = os.path.join(os.fspath(out_dir), rel)
-        os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-        eio.write_atomic(path, data)
-        paths.append(path)
-    return paths
-
-
-write_output_set = getattr(eio, "write_output_set", _write_output_set_local)
 
 
 # --------------------------------------------------------------------------- one run's record
@@ -338,6 +321,45 @@ def monte_carlo(scenario: Scenario, uset: UncertaintySet, sets: list[dict], samp
     return values, records
 
 
+# --------------------------------------------------------------------------- other references
+MOVES: tuple[tuple[float, float], ...] = ((0.3, 1.0), (-0.3, 1.0), (0.5, 0.5))
+"""Point-to-point moves of ``other_references``: (distance [m], duration [s]), quintic, from the initial
+position at t = 0.5 s, then held to the end of the horizon (3.5 s and more of standing still on the paper
+scenario)."""
+INSIDE_AMPLITUDE = 0.6
+"""Amplitude [m] of ``other_references``' sine inside the stroke (the claims' second scenario)."""
+
+
+def other_references(scenario: Scenario) -> list[tuple[str, Scenario]]:
+    """(name, scenario) of references the tuning never sees, on ``scenario``'s plant and horizon: the
+    ``MOVES`` and the scenario's sine at ``INSIDE_AMPLITUDE``. The paper's sine (amplitude pi/4 m beyond
+    the 0.65 m stroke) is all the tuner optimises over; a servo also has to move and stand still."""
+    out = [(f"move {d:+g} m in {T:g} s, hold", dataclasses.replace(
+        scenario, reference=PointToPointReference(distance=d, duration=T, time=0.5, start=scenario.y0))) for d, T in MOVES]
+    out.append((f"sine {INSIDE_AMPLITUDE:g} m", dataclasses.replace(scenario, reference=SINE,
+                                                                    yd_amplitude=INSIDE_AMPLITUDE)))
+    return out
+
+
+def reference_checks(scenario: Scenario, sets: list[dict], margins: DesignMargins, mode: str = "sampled",
+                     substeps: int = DEFAULT_SUBSTEPS) -> list[dict]:
+    """Every gain set on each of ``other_references`` (nominal plant), judged as a Monte Carlo run is
+    (``run_record``: status ok and ``margins`` held). One row per (reference, gain set)."""
+    rows = []
+    for name, sc in other_references(scenario):
+        for ctrl in CONTROLLERS:
+            mine = [s for s in sets if s["controller"] == ctrl]
+            if not mine:
+                continue
+            G = np.array([gains_vector(make_gains(ctrl, s["gains"])) for s in mine], float)
+            for s, row in zip(mine, evaluate_members(ctrl, G, [sc], mode, substeps)[0]):
+                rec = run_record(row, sc.params, margins)
+                rows.append({"reference": name, "controller": ctrl, "label": s["label"], "status": rec.status,
+                             "ok": rec.ok, "mae_mm": _num(rec.mae_mm), "stroke_margin_mm": _num(rec.stroke_margin_mm),
+                             "pressure_margin": _num(rec.pressure_margin)})
+    return rows
+
+
 def worst_key(rec: RunRecord, k: int) -> tuple:
     """Ranking of the worst sample: severity (SEVERITY), then for a stopped run the earliest stop,
     else the largest MAE; ties: the lowest sample index."""
@@ -378,11 +400,16 @@ def summarise(s: dict, recs: list[RunRecord], values: np.ndarray, uset: Uncertai
     }
 
 
-def build_report(args, prep, values, records, gains_label: str | None = None) -> dict:
-    """The report; ``gains_label`` names the gains file in it instead of its path (``tuning.verify``
-    passes its gain sets through a temporary file whose name would change every run)."""
+def build_report(args, prep, values, records, references: list[dict], gains_label: str | None = None) -> dict:
+    """The report; ``references``: ``reference_checks``' rows; ``gains_label`` names the gains file in it
+    instead of its path (``tuning.verify`` passes its gain sets through a temporary file whose name would
+    change every run)."""
     sc, uset = prep["scenario"], prep["uset"]
     entries = [summarise(s, records[(s["controller"], s["label"])], values, uset) for s in prep["sets"]]
+    for e in entries:
+        mine = [r for r in references if (r["controller"], r["label"]) == (e["controller"], e["label"])]
+        e["other_references"] = len(mine)
+        e["other_references_ok"] = sum(r["ok"] for r in mine)
     return {
         "settings": {"gains_file": gains_label or args.gains, "scenario": sc.name, "uncertainty_set": uset.name,
                      "samples": args.samples, "seed": args.seed, "horizon_s": sc.horizon, "mode": prep["mode"],
@@ -394,6 +421,7 @@ def build_report(args, prep, values, records, gains_label: str | None = None) ->
         "ok_means": "status ok (R8) and every margin of the set held on the member",
         "mae_percentiles_over": "runs that finished the horizon (status ok or left_domain)",
         "gain_sets": entries,
+        "other_references": {"plant": "nominal", "margins": "the uncertainty set's", "runs": references},
         "versions": {"python": platform.python_version(), "casadi": casadi.__version__, "numpy": np.__version__},
     }
 
@@ -442,6 +470,23 @@ def markdown_text(report: dict) -> str:
                      f"{_f(e['pressure_margin_min'])} | {_f(e['i_absmax_max'])} |")
     lines += ["", "## Verdict", ""]
     lines += [f"- {verdict(e)}" for e in report["gain_sets"]]
+    lines += ["", "## Other references (nominal plant; the tuning sees only the scenario's sine)", "",
+              "Each gain set on moves it was not tuned on, judged as a Monte Carlo run (status ok and the set's "
+              "margins held); cells give the status and the MAE [mm]. The moves start at 0.5 s and hold to the "
+              "end of the horizon.", ""]
+    refs = report["other_references"]["runs"]
+    names = list(dict.fromkeys(r["reference"] for r in refs))
+    lines += ["| controller | label | " + " | ".join(names) + " | ok |", "|---|---|" + "---|" * (len(names) + 1)]
+    for e in report["gain_sets"]:
+        cells = {r["reference"]: r for r in refs if (r["controller"], r["label"]) == (e["controller"], e["label"])}
+
+        def cell(r):
+            if r is None:
+                return "n/a"
+            what = "ok" if r["ok"] else ("margin violated" if r["status"] == "ok" else r["status"])
+            return f"{what}, {_f(r['mae_mm'])}"
+        lines.append(f"| {e['controller']} | {e['label']} | " + " | ".join(cell(cells.get(n)) for n in names)
+                     + f" | {e['other_references_ok']}/{e['other_references']} |")
     lines += ["", "## Worst sample per gain set", ""]
     for e in report["gain_sets"]:
         w = e["worst"]
@@ -537,11 +582,13 @@ def main(argv: list[str] | None = None, gains_label: str | None = None) -> int:
             f"{'s' * (n_sets > 1)}, seed {args.seed}, {prep['executor'].workers} worker(s)")
         values, records = monte_carlo(prep["scenario"], prep["uset"], prep["sets"], args.samples, args.seed,
                                       prep["mode"], prep["substeps"], prep["executor"], log)
-        report = build_report(args, prep, values, records, gains_label)
+        references = reference_checks(prep["scenario"], prep["sets"], prep["uset"].margins, prep["mode"],
+                                      prep["substeps"])
+        report = build_report(args, prep, values, records, references, gains_label)
         texts = (eio.json_text(report), markdown_text(report), runs_csv_text(report, values, records),
                  figure_png(report, records))
         files = dict(zip(OUTPUT_FILES, texts))
-        paths = write_output_set(args.out, files)
+        paths = eio.write_output_set(args.out, files)
         if not args.quiet:
             for e in report["gain_sets"]:
                 log(verdict(e))

@@ -244,17 +244,22 @@ def robustness_lines(rob: dict) -> list[str]:
          f"`python -m tuning.robustness`: {s['samples']} plants drawn uniformly (seed {s['seed']}) from the "
          f"uncertainty set '{s['uncertainty_set']}'; a run counts as ok when its status is ok and every margin of "
          f"the set held. Target for the `robust` sets: fraction ok >= {rob['target_fraction_ok']}.", "",
-         "| controller | gain set | fraction ok | MAE p50 [mm] | MAE p95 [mm] | MAE max [mm] | verdict |",
-         "|---|---|---|---|---|---|---|"]
+         "| controller | gain set | fraction ok | MAE p50 [mm] | MAE p95 [mm] | MAE max [mm] | verdict | "
+         "other references ok |",
+         "|---|---|---|---|---|---|---|---|"]
     for e in rob["gain_sets"]:
         if e["label"] == "robust":
             verdict = "meets the target" if e["fraction_ok"] >= rob["target_fraction_ok"] else "MISSES the target"
         else:
             verdict = "not usable on an uncertain plant" if e["fraction_ok"] < 0.9 else "holds on most plants"
         L.append(f"| {e['controller']} | {e['label']} | {e['fraction_ok']:.3f} | {_fmt(e.get('mae_mm_p50'))} | "
-                 f"{_fmt(e.get('mae_mm_p95'))} | {_fmt(e.get('mae_mm_max'))} | {verdict} |")
+                 f"{_fmt(e.get('mae_mm_p95'))} | {_fmt(e.get('mae_mm_max'))} | {verdict} | "
+                 f"{e.get('other_references_ok', 'n/a')}/{e.get('other_references', 'n/a')} |")
     L += ["", "The nominal `tuned` sets ride the domain's bounds on the exact Table I plant; they are not meant "
-              "to survive a plant off by 10 %, and the table says so. Details: `robustness.md`.", ""]
+              "to survive a plant off by 10 %, and the table says so. 'Other references': the nominal plant "
+              "under moves of 0.3-0.5 m that hold still afterwards and a sine inside the stroke, none of which "
+              "the tuning sees; ok as in the Monte Carlo. A set tuned on the paper's sine alone need not carry "
+              "over. Details: `robustness.md`.", ""]
     return L
 
 
@@ -518,7 +523,8 @@ def run(args, log) -> dict:
     rob, rob_files = run_robustness(tuned_report, args.quick, args.quiet)
     v["robustness"] = {"command": "python -m tuning.robustness", "settings": rob["settings"],
                        "gain_sets": [{k: e.get(k) for k in ("controller", "label", "samples", "fraction_ok",
-                                                             "mae_mm_p50", "mae_mm_p95", "mae_mm_max")}
+                                                             "mae_mm_p50", "mae_mm_p95", "mae_mm_max",
+                                                             "other_references", "other_references_ok")}
                                      for e in rob["gain_sets"]],
                        "target_fraction_ok": rob["target_fraction_ok"]}
     v["wall_time_s"] = round(time.perf_counter() - t0, 1)
