@@ -13,6 +13,8 @@ Outputs (``--out``, default ``results/``), written together after every run fini
   counts by status, ``mae_mm_p50/p95/max`` over the runs that finished the horizon, the smallest
   margins left, max |i|, and the worst sample (its drawn values);
 - ``robustness.md``: the same as a table and a plain verdict per gain set;
+- in both: every gain set on references the tuning never sees (``other_references``: moves that then
+  hold still, a sine inside the stroke) on the nominal plant, judged the same way (``reference_checks``);
 - ``robustness_runs.csv``: one row per run (drawn values, status, MAE, margins left, max |i|);
 - ``figures/robustness.png``: the MAE distribution per gain set, failures marked.
 
@@ -32,6 +34,7 @@ Exit status: 0 done (whatever the fraction ok); 2 bad input (one line, nothing w
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import math
@@ -39,7 +42,6 @@ import os
 import platform
 import sys
 import time
-import dataclasses
 from dataclasses import dataclass
 
 import casadi
@@ -334,8 +336,10 @@ def other_references(scenario: Scenario) -> list[tuple[str, Scenario]]:
     """(name, scenario) of references the tuning never sees, on ``scenario``'s plant and horizon: the
     ``MOVES`` and the scenario's sine at ``INSIDE_AMPLITUDE``. The paper's sine (amplitude pi/4 m beyond
     the 0.65 m stroke) is all the tuner optimises over; a servo also has to move and stand still."""
-    out = [(f"move {d:+g} m in {T:g} s, hold", dataclasses.replace(
-        scenario, reference=PointToPointReference(distance=d, duration=T, time=0.5, start=scenario.y0))) for d, T in MOVES]
+    out = [(f"move {d:+g} m in {T:g} s, hold",
+            dataclasses.replace(scenario, reference=PointToPointReference(distance=d, duration=T, time=0.5,
+                                                                          start=scenario.y0)))
+           for d, T in MOVES]
     out.append((f"sine {INSIDE_AMPLITUDE:g} m", dataclasses.replace(scenario, reference=SINE,
                                                                     yd_amplitude=INSIDE_AMPLITUDE)))
     return out
