@@ -480,17 +480,18 @@ def markdown_text(report: dict) -> str:
               "end of the horizon.", ""]
     refs = report["other_references"]["runs"]
     names = list(dict.fromkeys(r["reference"] for r in refs))
+    cells = {(r["reference"], r["controller"], r["label"]): r for r in refs}
+
+    def cell(r):
+        if r is None:
+            return "n/a"
+        what = "ok" if r["ok"] else ("margin violated" if r["status"] == "ok" else r["status"])
+        return f"{what}, {_f(r['mae_mm'])}"
+
     lines += ["| controller | label | " + " | ".join(names) + " | ok |", "|---|---|" + "---|" * (len(names) + 1)]
     for e in report["gain_sets"]:
-        cells = {r["reference"]: r for r in refs if (r["controller"], r["label"]) == (e["controller"], e["label"])}
-
-        def cell(r):
-            if r is None:
-                return "n/a"
-            what = "ok" if r["ok"] else ("margin violated" if r["status"] == "ok" else r["status"])
-            return f"{what}, {_f(r['mae_mm'])}"
-        lines.append(f"| {e['controller']} | {e['label']} | " + " | ".join(cell(cells.get(n)) for n in names)
-                     + f" | {e['other_references_ok']}/{e['other_references']} |")
+        row = " | ".join(cell(cells.get((n, e["controller"], e["label"]))) for n in names)
+        lines.append(f"| {e['controller']} | {e['label']} | {row} | {e['other_references_ok']}/{e['other_references']} |")
     lines += ["", "## Worst sample per gain set", ""]
     for e in report["gain_sets"]:
         w = e["worst"]

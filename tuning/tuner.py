@@ -299,8 +299,7 @@ def _finish(task: TuneTask, outs, executor, say) -> TuneResult:
 
 
 def _trust(task: TuneTask, a: Answer, executor) -> dict:
-    members = task.members if task.robust else ()
-    return trust_check(task.cfg, task.members[0], a.gains, a.mae_mm, task.margins, task.check_cfg, members,
+    return trust_check(task.cfg, task.members[0], a.gains, a.mae_mm, task.margins, task.check_cfg, task.members,
                        a.worst_mae_mm, task.compiled, executor)
 
 
