@@ -12,7 +12,7 @@ Only the fixed-step ``rk`` integrator is batched (CVODES cannot be expanded into
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from functools import lru_cache
 
 import casadi as ca
@@ -26,7 +26,7 @@ from .gains import GAIN_NAMES, check_controller, gain_matrix, gains_vector
 from .integrators import DEFAULT_SUBSTEPS
 from .plant import P_NAMES, parameter_vector
 from .scenario import Scenario
-from .simulation import loop_config, resolve_scenario
+from .simulation import loop_config, member_config, resolve_scenario
 
 
 def default_threads() -> int:
@@ -124,13 +124,21 @@ def _num(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
 
-def _structure_mismatch(a: Scenario, b: Scenario) -> str | None:
-    """Name of the first structural field where plant b differs from scenario a (None: same)."""
-    sa, sb = structural_scenario(a), structural_scenario(b)
-    for f in fields(Scenario):
-        if getattr(sa, f.name) != getattr(sb, f.name):
-            return f.name
+def _grid_mismatch(a: Scenario, b: Scenario) -> str | None:
+    """Name of the first sample-grid field (``fs``, ``horizon``) where plant b differs from scenario a."""
+    for name in ("fs", "horizon"):
+        if getattr(a, name) != getattr(b, name):
+            return name
     return None
+
+
+def structure_groups(members) -> list[list[int]]:
+    """Indices of ``members`` grouped by structure (``fastpath.structural_scenario``), in order of first
+    appearance: one ``param_input`` kernel serves each group."""
+    groups: dict = {}
+    for k, m in enumerate(members):
+        groups.setdefault(structural_scenario(m), []).append(k)
+    return list(groups.values())
 
 
 def batch_metrics(scenario="paper", controller: str = "pd", gains=None, mode: str = "sampled",
@@ -141,9 +149,10 @@ def batch_metrics(scenario="paper", controller: str = "pd", gains=None, mode: st
 
     ``threads``: default all cores. ``cfg`` overrides mode/substeps (it must be an ``rk`` loop of
     the scenario's horizon). The integrator is RK4 with ``substeps`` steps per sample.
-    ``plants``: Scenario objects of the structure of ``scenario`` (same horizon, fs, reference,
-    plant kind, initial state; other plant parameters and disturbance free), one per gain row, or
-    one gain row for all of them; evaluated by the ``param_input`` kernel (one compile for all).
+    ``plants``: Scenario objects on the sample grid of ``scenario`` (same fs and horizon), one per gain
+    row, or one gain row for all of them; evaluated by the ``param_input`` kernel of each plant's
+    structure (``structure_groups``: plants that differ only in plant parameters and disturbance share
+    one compile; another reference, plant kind or initial state is another kernel).
     ``executor``: what maps the chunks (default ``ehss_sym.executor.get_executor(threads)``).
     ``substep_tol``: choose the substeps of each sample from ``substeps`` up by step doubling to
     this tolerance (``ehss_sym.adaptive``; sampled mode) instead of ``substeps`` in every sample.
@@ -161,10 +170,10 @@ def batch_metrics(scenario="paper", controller: str = "pd", gains=None, mode: st
         if not members:
             raise InputError("plants must be a non-empty list of scenarios")
         for k, m in enumerate(members):
-            bad = _structure_mismatch(sc, m)
+            bad = _grid_mismatch(sc, m)
             if bad is not None:
-                raise InputError(f"plants[{k}] differs from the scenario in {bad!r} (allowed to differ: the "
-                                 f"plant parameters, reduced_b0, fb_amplitude, fb_frequency)")
+                raise InputError(f"plants[{k}] differs from the scenario in {bad!r} (every plant must share the "
+                                 f"scenario's sample grid: fs and horizon)")
         if len(G) == 1:
             G = np.repeat(G, len(members), axis=0)
         elif len(G) != len(members):
@@ -172,12 +181,19 @@ def batch_metrics(scenario="paper", controller: str = "pd", gains=None, mode: st
     # --- end of input validation ---
     if cfg is None:
         cfg = loop_config(sc, controller, mode, "rk", substeps)
-    spec = KernelSpec(sc, cfg, "metrics", param_input=members is not None, substep_tol=substep_tol)
-    P = None if members is None else np.array([parameter_vector(m) for m in members], float).T
     if executor is None:
         threads = default_threads() if threads is None else max(1, int(threads))
         executor = get_executor(min(threads, len(G)))
-    stats = evaluate_batch(spec, G.T, compiled=compiled, P=P, executor=executor)
+    if members is None:
+        spec = KernelSpec(sc, cfg, "metrics", substep_tol=substep_tol)
+        stats = evaluate_batch(spec, G.T, compiled=compiled, executor=executor)
+    else:
+        stats = np.empty((len(METRIC_NAMES), len(G)))
+        for idx in structure_groups(members):
+            m0 = members[idx[0]]
+            spec = KernelSpec(m0, member_config(cfg, m0), "metrics", param_input=True, substep_tol=substep_tol)
+            P = np.array([parameter_vector(members[k]) for k in idx], float).T
+            stats[:, idx] = evaluate_batch(spec, G[idx].T, compiled=compiled, P=P, executor=executor)
     col = {name: stats[k] for k, name in enumerate(METRIC_NAMES)}
     pars = [m.params for m in members] if members is not None else [sc.params] * len(G)
     mae, sur, status, n_valid, iabs, s_margin, v_min, p_margin = [], [], [], [], [], [], [], []

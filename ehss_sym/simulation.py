@@ -5,7 +5,7 @@ The Python API for notebooks and the engine of ``python -m ehss_sym.simulate``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -251,6 +251,12 @@ def loop_config(scenario: Scenario, controller: str, mode: str = "sampled", inte
     """The closed-loop structure for ``scenario`` (its Ts, N and plant) and the given options."""
     return LoopConfig(controller, mode, integrator, scenario.Ts, scenario.n_samples, substeps, rtol, atol,
                       scenario.plant, None if scenario.reference.kind == "sine" else scenario.reference)
+
+
+def member_config(cfg: LoopConfig, scenario: Scenario) -> LoopConfig:
+    """``cfg`` (controller, mode, integrator, steps, tolerances) for ``scenario``'s plant kind and reference,
+    as ``loop_config`` would give it; the sample grid stays ``cfg``'s (a member shares it)."""
+    return replace(cfg, plant=scenario.plant, reference=None if scenario.reference.kind == "sine" else scenario.reference)
 
 
 def initial_loop_state(scenario: Scenario, cfg: LoopConfig) -> list[float]:

@@ -125,11 +125,31 @@ def test_chunking_workers_and_executor_do_not_change_a_single_bit():
 def test_bad_plants_are_input_errors():
     with pytest.raises(InputError, match="horizon"):  # the scenario's 5 s against a 0.2 s plant
         batch_metrics("paper", "pd", [[45.0, 14.0]], plants=[preset("paper").with_horizon(0.2)])
-    with pytest.raises(InputError, match="yd_amplitude"):
+    with pytest.raises(InputError, match="fs"):
         batch_metrics("paper", "pd", [[45.0, 14.0]], horizon=0.1,
-                      plants=[with_overrides(preset("paper"), {"yd_amplitude": 0.5})])
+                      plants=[with_overrides(preset("paper"), {"fs": 500.0}).with_horizon(0.1)])
     with pytest.raises(InputError, match="gain rows"):
         batch_metrics("paper", "pd", [[45.0, 14.0]] * 2, horizon=0.1, plants=PLANTS[:3])
+
+
+def test_plants_on_other_references_get_their_own_kernel_and_match_simulate():
+    """Plants of one batch on three references (the sine, the sine at 0.5 m, a move that holds still),
+    interleaved: each run equals ``simulate`` on its own scenario (rk), and the move's MAE is not the sine's."""
+    from ehss_sym.batch import structure_groups
+    from tuning.uncertainty import move_scenario
+
+    sc = preset("paper").with_horizon(1.5)
+    move = move_scenario(with_overrides(sc, {"m": 7.7}), 0.3, 0.5)
+    amp = with_overrides(sc, {"yd_amplitude": 0.5, "Ps": 1.9e6})
+    plants = [sc, move, amp, with_overrides(sc, {"beta": 1.6e7}), move]
+    assert structure_groups(plants) == [[0, 3], [1, 4], [2]]
+    rows = [[45.0, 14.0], [20.0, 2.0], [45.0, 14.0], [20.0, 2.0], [45.0, 14.0]]
+    res = batch_metrics(sc, "pd", rows, plants=plants)
+    for k, (m, g) in enumerate(zip(plants, rows)):
+        ref = simulate(m, "pd", g, integrator="rk")
+        assert res.status[k] == ref.status, k
+        assert res.mae_mm[k] == pytest.approx(ref.metrics.mae_mm, rel=1e-12), k
+    assert res.mae_mm[1] < 0.2 * res.mae_mm[3]
 
 
 def test_adaptive_batch_over_plants_equals_the_adaptive_kernel_run_by_run():

@@ -183,6 +183,35 @@ def test_robust_set_holds_its_margins_on_every_member_and_costs_mae(tmp_path):
     assert rob["check"]["members_substeps"] == report["settings"]["substeps"] and rob["check"]["members_inside"]
 
 
+def test_robust_set_keeps_its_margins_on_the_moves_of_its_set(tmp_path):
+    """A set with one range and a move that holds still: the robust PD, re-simulated by plain ``simulate`` on
+    the nominal plant and both corners on that move (the reference the tuner's move members carry), stays
+    ``ok`` inside the margins, and the report names the move."""
+    from tuning.uncertainty import load_uncertainty, move_members
+
+    path = tmp_path / "moves.toml"
+    path.write_text("moves = [[0.3, 0.3]]\n[ranges]\nm = [5.6, 8.4]\n[margins]\npressure_margin = 0.05\n"
+                    "stroke_margin = 5.0\n", encoding="utf-8")
+    out = tmp_path / "r"
+    out.mkdir()
+    argv = ["--controller", "pd", "--horizon", "1.8", "--runs", "1", "--evals", "100", "--max-iter", "60",
+            "--sets", "robust", "--robust", str(path), "--out", str(out), "--quiet"]
+    assert optimize.main(argv) == 0
+    report = json.loads((out / "tuned_gains.json").read_text())
+    rob = _set(report, "pd", "robust")
+    assert rob["moves"] == [[0.3, 0.3]] and rob["check_members"] == 2 + optimize.ROBUST_SAMPLES + 3
+    uset = load_uncertainty(str(path))
+    m = uset.margins
+    for member in move_members(Scenario(horizon=1.8), uset):
+        r = simulate(member, "pd", rob["gains"], integrator="rk", substeps=report["settings"]["substeps"])
+        assert r.status == "ok"
+        par = member.params
+        lo, hi = m.pressure_bounds(par)
+        assert np.max(np.abs(r.y)) <= m.stroke_limit(par)
+        assert lo <= np.min(r.P1) and np.max(r.P1) <= hi and lo <= np.min(r.P2) and np.max(r.P2) <= hi
+        assert abs(r.y_d[-1] - 0.3) < 1e-12  # the move, held
+
+
 def test_stroke_bound_matches_quadrature():
     """Closed form of SPEC 2's bound vs numerical quadrature over one period (1e-6 relative)."""
     sc = Scenario()

@@ -31,6 +31,23 @@ def test_practical_is_the_issue_set():
     assert u.fields == tuple(PRACTICAL)
     assert u.margins == DesignMargins(pressure=0.05, stroke_mm=5.0, current_limit=None)
     assert u.as_dict()["margins"] == {"pressure_margin": 0.05, "stroke_margin_mm": 5.0, "current_limit_a": None}
+    assert u.moves == ((0.4, 0.75),)  # beyond the issue's set: one move that holds still (module docstring)
+
+
+def test_move_members_are_the_nominal_plant_and_corners_on_each_fitting_move():
+    """The practical set's move on the paper scenario: 1 + 64 members, quintic from y0 at MOVE_START, the
+    corners in ``corners`` order; a horizon that leaves under HOLD_MIN of standing still has none."""
+    from tuning.uncertainty import HOLD_MIN, MOVE_START, corners, move_members
+
+    u = BUILTIN_SETS["practical"]
+    sc = preset("paper")
+    ms = move_members(sc, u)
+    assert len(ms) == 1 + 2 ** len(u.ranges)
+    assert [m.params for m in ms] == [sc.params] + [c.params for c in corners(sc, u)]
+    ref = ms[0].reference
+    assert (ref.kind, ref.distance, ref.duration, ref.time, ref.start) == ("point-to-point", 0.4, 0.75, MOVE_START, 0.0)
+    assert move_members(sc.with_horizon(MOVE_START + 0.75 + HOLD_MIN - 0.01), u) == []
+    assert len(move_members(sc.with_horizon(MOVE_START + 0.75 + HOLD_MIN), u)) == 65
 
 
 def test_toml_file_and_round_trip(tmp_path):
@@ -128,6 +145,13 @@ BAD_FILES = {
     "stroke_margin_negative": ("[ranges]\nm = [6, 8]\n[margins]\nstroke_margin = -1.0\n", ["stroke margin", ">= 0"]),
     "current_limit_zero": ("[ranges]\nm = [6, 8]\n[margins]\ncurrent_limit = 0.0\n", ["current limit", "> 0"]),
     "margin_text": ('[ranges]\nm = [6, 8]\n[margins]\nstroke_margin = "5 mm"\n', ["'stroke_margin'", "number"]),
+    "moves_not_list": ("moves = 0.4\n[ranges]\nm = [6, 8]\n", ["'moves'", "[distance m, duration s]"]),
+    "move_three": ("moves = [[0.4, 0.75, 1]]\n[ranges]\nm = [6, 8]\n", ["'moves'", "[distance m, duration s]"]),
+    "move_text": ('moves = [["0.4", 0.75]]\n[ranges]\nm = [6, 8]\n', ["move", "two numbers"]),
+    "move_zero": ("moves = [[0.0, 0.75]]\n[ranges]\nm = [6, 8]\n", ["move", "distance != 0"]),
+    "move_duration": ("moves = [[0.4, -1.0]]\n[ranges]\nm = [6, 8]\n", ["move", "duration > 0"]),
+    "move_beyond_stroke": ("moves = [[0.64, 0.75]]\n[ranges]\nm = [6, 8]\n[margins]\nstroke_margin = 10.0\n",
+                           ["move [0.64, 0.75]", "stroke", "0.639718"]),
     "margin_unknown": ("[ranges]\nm = [6, 8]\n[margins]\nvolume_margin = 1.0\n",
                        ["'volume_margin'", "pressure_margin", "stroke_margin", "current_limit"]),
 }

@@ -7,7 +7,8 @@ For each controller and each gain set asked for (``--sets``, default all):
 - ``tuned_b0`` (ADRC only): the same with b0 free;
 - ``robust``: the worst-case (or ``--robust-objective mean``) MAE over an uncertainty set
   (``--robust``, default the built-in ``practical``) with its margins holding for every member of
-  the check set (``tuning.uncertainty``: corners plus seeded samples).
+  the check set (``tuning.uncertainty``: corners plus seeded samples, and the nominal plant and corners on
+  each of the set's moves that then hold still).
 
 Each set is found by ``tuning.tuner.tune``: ``--runs`` independent global runs (seeded screening
 and CMA-ES over log-gains through the compiled batch path), each refined by SLSQP with exact
@@ -48,6 +49,7 @@ from .problem import KS_RHO
 from .space import SearchSpace, parse_bounds
 from .tables import TABLE_FILES, attach_limit_ratios, markdown_text, write_tables
 from .tuner import TuneTask, tune_many
+from .uncertainty import HOLD_MIN, fitting_moves
 
 PROG = "optimize"
 SETS = ("tuned", "tuned_b0", "robust")
@@ -228,8 +230,10 @@ def stability_margins(scenario: Scenario, controller: str, gains) -> dict | None
 
 
 def _robust_members(scenario: Scenario, uset, seed: int):
-    from .uncertainty import corners, sample
-    check = corners(scenario, uset) + sample(scenario, uset, ROBUST_SAMPLES, seed)
+    """The nominal plant, the set's corners, ``ROBUST_SAMPLES`` seeded draws, then its moves (nominal plant
+    and corners on each move: ``tuning.uncertainty.move_members``)."""
+    from .uncertainty import corners, move_members, sample
+    check = corners(scenario, uset) + sample(scenario, uset, ROBUST_SAMPLES, seed) + move_members(scenario, uset)
     return (scenario,) + tuple(check)
 
 
@@ -261,6 +265,11 @@ def run(args, prep, log) -> dict:
             robust = label == "robust"
             margins = _margins(args, prep["uncertainty"].margins) if robust else prep["margins"]
             members = _robust_members(sc, prep["uncertainty"], args.seed) if robust else (sc,)
+            if robust:
+                skipped = [mv for mv in prep["uncertainty"].moves if mv not in fitting_moves(sc, prep["uncertainty"])]
+                for d, T in skipped:
+                    log(f"[{label} {ctrl}] move [{d:g} m, {T:g} s] of set {prep['uncertainty'].name!r} left out: it "
+                        f"does not leave {HOLD_MIN:g} s of the {sc.horizon:g} s horizon to stand still")
             runs = min(args.runs, ROBUST_RUNS) if robust else args.runs
             ev = max(1, int(evals * ROBUST_EVALS_FACTOR)) if robust else evals
             max_iter = args.max_iter or (ROBUST_MAX_ITER if robust else DEFAULT_MAX_ITER[ctrl])
@@ -295,7 +304,8 @@ def run(args, prep, log) -> dict:
             worst = (b.check or {}).get("members_worst_mae_mm", b.worst_mae_mm)  # with --substeps, as mae_mm
             entry.update(worst_mae_mm=worst, nominal_mae_mm=entry["mae_mm"],
                          uncertainty_set=prep["uncertainty"].name, robust_objective=args.robust_objective,
-                         check_members=len(members) - 1, active_members=len(b.active_members))
+                         check_members=len(members) - 1, active_members=len(b.active_members),
+                         moves=[list(mv) for mv in fitting_moves(sc, prep["uncertainty"])])
         gain_sets[ctrl].append(entry)
     gain_sets = [s for ctrl in prep["controllers"] for s in gain_sets[ctrl]]
     bound_mm = 1e3 * stroke_bound_closed_form(sc)

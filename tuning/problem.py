@@ -22,12 +22,14 @@ from functools import cached_property
 
 import numpy as np
 
+from ehss_sym.batch import structure_groups
 from ehss_sym.closedloop import LoopConfig
 from ehss_sym.fastpath import KernelSpec, kernel
 from ehss_sym.gains import GAIN_NAMES
 from ehss_sym.margins import DesignMargins
 from ehss_sym.plant import parameter_vector
 from ehss_sym.scenario import Scenario
+from ehss_sym.simulation import member_config
 
 from .space import SearchSpace
 
@@ -77,7 +79,8 @@ class DesignProblem:
 
     space: SearchSpace
     cfg: LoopConfig
-    """Loop structure (controller, mode, rk substeps, N): the same for every member."""
+    """Loop structure (controller, mode, rk substeps, N): the same for every member, each with its own plant
+    kind and reference (``ehss_sym.simulation.member_config``)."""
     members: tuple[Scenario, ...]
     """Plants the constraints must hold for; members[0] is the nominal one."""
     margins: DesignMargins = field(default_factory=DesignMargins)
@@ -92,35 +95,44 @@ class DesignProblem:
         return np.array([k for k in range(8) if k < 6 or self.margins.current_limit is not None])
 
     @cached_property
-    def _specs(self) -> dict[bool, KernelSpec]:
-        """The objective kernel with sensitivities in the free gains (True), or without any (False)."""
-        names = GAIN_NAMES[self.cfg.controller]
-        sens = tuple(names.index(n) for n in self.space.free)
-        return {d: KernelSpec(self.members[0], self.cfg, "objective", sens if d else (), param_input=True,
-                              ks_rho=self.ks_rho) for d in (True, False)}
+    def _structures(self) -> list[int]:
+        """For each member, the index of the first member of its structure (``ehss_sym.batch.structure_groups``:
+        members on another reference, e.g. a move that holds still, have their own kernel)."""
+        first = [0] * len(self.members)
+        for idx in structure_groups(self.members):
+            for k in idx:
+                first[k] = idx[0]
+        return first
 
     @cached_property
-    def _kernels(self) -> dict:
-        return {}
+    def _specs(self) -> dict[tuple[int, bool], KernelSpec]:
+        """(first member of a structure, with derivatives) -> the objective kernel of that structure with
+        sensitivities in the free gains (True), or without any (False)."""
+        names = GAIN_NAMES[self.cfg.controller]
+        sens = tuple(names.index(n) for n in self.space.free)
+        return {(m, d): KernelSpec(self.members[m], member_config(self.cfg, self.members[m]), "objective",
+                                   sens if d else (), param_input=True, ks_rho=self.ks_rho).structure()
+                for m in set(self._structures) for d in (True, False)}
 
-    def _kernel(self, derivatives: bool):
-        if derivatives not in self._kernels:
-            self._kernels[derivatives] = kernel(self._specs[derivatives], self.compiled)
-        return self._kernels[derivatives]
+    def _spec(self, member: int, derivatives: bool) -> KernelSpec:
+        return self._specs[(self._structures[member], derivatives)]
 
     def build(self) -> None:
-        """Build (or load) both kernels in this process, so that worker processes find them in the disk cache."""
-        for derivatives in (True, False):
-            self._kernel(derivatives)
+        """Build (or load) the kernels of every structure in this process, so that worker processes find them
+        in the disk cache."""
+        for m in sorted(set(self._structures)):
+            for derivatives in (True, False):
+                kernel(self._spec(m, derivatives), self.compiled)
 
     def _outputs(self, g, which, derivatives: bool) -> list[dict]:
         """Kernel outputs for the members ``which`` (in order), in worker processes when there are several."""
-        ex, spec = self.executor, self._specs[derivatives]
+        ex = self.executor
+        items = [(self._spec(m, derivatives), self.compiled, g, self._params[m]) for m in which]
         if ex is not None and getattr(ex, "workers", 1) > 1 and len(which) > 1:
-            self._kernel(derivatives)  # build (or load) once here: the workers find it in the disk cache
-            return ex.map(_member_outputs, [(spec, self.compiled, g, self._params[m]) for m in which])
-        f = self._kernel(derivatives)
-        return [_member_outputs((spec, self.compiled, g, self._params[m]), f) for m in which]
+            for spec in dict.fromkeys(it[0] for it in items):  # build (or load) once here: workers find it on disk
+                kernel(spec, self.compiled)
+            return ex.map(_member_outputs, items)
+        return [_member_outputs(it) for it in items]
 
     @cached_property
     def _params(self) -> list[np.ndarray]:
@@ -164,10 +176,10 @@ class DesignProblem:
         return float(np.max(values.ks[:, rows] - values.qmax[:, rows]))
 
 
-def _member_outputs(item, f=None) -> dict:
+def _member_outputs(item) -> dict:
     """Worker task: (spec, compiled, g, p) -> the kernel's J, ks, qmax (and dJ, dks with sensitivities)
     as numpy arrays."""
     spec, compiled, g, p = item
-    f = f if f is not None else kernel(spec, compiled)
+    f = kernel(spec, compiled)
     out = f(g=g, p=p)
     return {k: np.array(out[k]) for k in ("J", "dJ", "ks", "dks", "qmax") if k in out}

@@ -58,11 +58,11 @@ from ehss_sym.gains import CONTROLLERS, gains_dict, gains_vector, make_gains
 from ehss_sym.margins import DesignMargins
 from ehss_sym.overrides import apply_overrides, parse_overrides
 from ehss_sym.progress import PrintLog
-from ehss_sym.reference import SINE, PointToPointReference
+from ehss_sym.reference import SINE
 from ehss_sym.scenario import PRESETS, Scenario, load_scenario
 from ehss_sym.simulation import loop_config
 
-from .uncertainty import BUILTIN_SETS, UncertaintySet, draws, load_uncertainty, member
+from .uncertainty import BUILTIN_SETS, UncertaintySet, draws, load_uncertainty, member, move_scenario
 
 PROG = "robustness"
 DEFAULT_SAMPLES = 1000
@@ -326,8 +326,8 @@ def monte_carlo(scenario: Scenario, uset: UncertaintySet, sets: list[dict], samp
 # --------------------------------------------------------------------------- other references
 MOVES: tuple[tuple[float, float], ...] = ((0.3, 1.0), (-0.3, 1.0), (0.5, 0.5))
 """Point-to-point moves of ``other_references``: (distance [m], duration [s]), quintic, from the initial
-position at t = 0.5 s, then held to the end of the horizon (3.5 s and more of standing still on the paper
-scenario)."""
+position at ``tuning.uncertainty.MOVE_START`` = 0.5 s, then held to the end of the horizon (3.5 s and more
+of standing still on the paper scenario). None is the move of the ``practical`` set's robust tuning."""
 INSIDE_AMPLITUDE = 0.6
 """Amplitude [m] of ``other_references``' sine inside the stroke (the claims' second scenario)."""
 
@@ -336,10 +336,7 @@ def other_references(scenario: Scenario) -> list[tuple[str, Scenario]]:
     """(name, scenario) of references the tuning never sees, on ``scenario``'s plant and horizon: the
     ``MOVES`` and the scenario's sine at ``INSIDE_AMPLITUDE``. The paper's sine (amplitude pi/4 m beyond
     the 0.65 m stroke) is all the tuner optimises over; a servo also has to move and stand still."""
-    out = [(f"move {d:+g} m in {T:g} s, hold",
-            dataclasses.replace(scenario, reference=PointToPointReference(distance=d, duration=T, time=0.5,
-                                                                          start=scenario.y0)))
-           for d, T in MOVES]
+    out = [(f"move {d:+g} m in {T:g} s, hold", move_scenario(scenario, d, T)) for d, T in MOVES]
     out.append((f"sine {INSIDE_AMPLITUDE:g} m", dataclasses.replace(scenario, reference=SINE,
                                                                     yd_amplitude=INSIDE_AMPLITUDE)))
     return out
@@ -474,10 +471,11 @@ def markdown_text(report: dict) -> str:
                      f"{_f(e['pressure_margin_min'])} | {_f(e['i_absmax_max'])} |")
     lines += ["", "## Verdict", ""]
     lines += [f"- {verdict(e)}" for e in report["gain_sets"]]
-    lines += ["", "## Other references (nominal plant; the tuning sees only the scenario's sine)", "",
+    lines += ["", "## Other references (nominal plant; none of them is tuned on)", "",
               "Each gain set on moves it was not tuned on, judged as a Monte Carlo run (status ok and the set's "
               "margins held); cells give the status and the MAE [mm]. The moves start at 0.5 s and hold to the "
-              "end of the horizon.", ""]
+              "end of the horizon. The nominal sets are tuned on the scenario's sine only; the robust sets also "
+              "on the moves of their uncertainty set (`practical`: +0.4 m in 0.75 s), none of these.", ""]
     refs = report["other_references"]["runs"]
     names = list(dict.fromkeys(r["reference"] for r in refs))
     cells = {(r["reference"], r["controller"], r["label"]): r for r in refs}

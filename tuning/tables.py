@@ -132,9 +132,11 @@ def markdown_text(report: dict) -> str:
                     if report.get("limit_mae_mm") else ""))
     u = s.get("uncertainty_set")
     if u:
+        moves = "; ".join(f"{d:+g} m in {T:g} s" for d, T in u.get("moves", []))
         lines.append(f"`robust`: {s['robust_objective']}-case MAE over the uncertainty set '{u['name']}' "
-                     f"(its corners plus seeded samples), its margins holding on every member; its MAE row is "
-                     f"the nominal plant's.")
+                     f"(its corners plus seeded samples" + (f", and the nominal plant and corners on a move that "
+                                                           f"then holds still: {moves}" if moves else "")
+                     + "), its margins holding on every member; its MAE row is the nominal plant's.")
     lines.append("")
     for ctrl in s["controllers"]:
         cols = columns(report, ctrl)

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ehss_sym.batch import batch_metrics
+from ehss_sym.batch import batch_metrics, structure_groups
 from ehss_sym.gains import gains_dict, gains_from_vector
 from ehss_sym.margins import DesignMargins
 from ehss_sym.progress import PrintLog
@@ -331,7 +331,8 @@ def _prebuild(item: tuple[str, TuneTask]) -> None:
         DesignProblem(t.space, t.cfg, t.members, t.margins, t.ks_rho, t.compiled).build()
         return
     u = np.full(t.space.n, 0.5)
-    Evaluator(t.space, t.cfg, t.members[:2], t.margins, t.compiled)(u)
+    firsts = [idx[0] + 1 for idx in structure_groups(t.members[1:])]  # one member of each structure
+    Evaluator(t.space, t.cfg, t.members[:1] + tuple(t.members[k] for k in firsts), t.margins, t.compiled)(u)
 
 
 def run_job(item, executor=None) -> tuple[GlobalRun, "Answer | None", float]:

@@ -9,6 +9,7 @@ read the same sets.
 A set is a built-in name (``BUILTIN_SETS``: ``practical``) or a TOML file::
 
     name = "my-servo"            # optional; default: the file's stem
+    moves = [[0.4, 0.75]]        # optional: [distance m, duration s] of moves that then hold still
     [ranges]                     # field = [lo, hi], lo < hi, by SPEC name
     m = [5.6, 8.4]
     beta = [1.6e7, 2.4e7]
@@ -27,9 +28,18 @@ Physical members: every validation of a plant or scenario (m > 0, Ct >= 0, Ps > 
 |y0| < V0/A1, ...) is monotone in one field or linear in two (Ps - Pr, V0 - |y0| A1), and the
 stroke margin must stay below V0/A1; such a condition holds on the whole box iff it holds at its
 2^k corners, so ``check_physical`` builds every corner (at most ``MAX_RANGES`` ranges).
+
+Moves (``UncertaintySet.moves``): the scenario's sine keeps the valve moving, and a loop tuned on it
+alone can be unstable standing still (the robust ADRC set tuned without moves limit-cycled into P2 > Ps
+on every move of ``tuning.robustness``). Each move (quintic, from the initial position at ``MOVE_START``,
+then held to the end of the horizon) adds the nominal plant and every corner on that reference to the
+members the robust tuner must keep inside the margins (``move_members``; a move that leaves less than ``HOLD_MIN`` of the horizon
+to stand still is left out); their MAE counts in the robust objective like any member's (on the paper
+scenario it is a tenth of the sine's).
 """
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from dataclasses import dataclass, field
@@ -45,6 +55,7 @@ except ModuleNotFoundError:  # Python 3.10
 from ehss_sym.errors import InputError
 from ehss_sym.margins import DesignMargins
 from ehss_sym.overrides import OVERRIDE_NAMES, apply_overrides
+from ehss_sym.reference import PointToPointReference
 from ehss_sym.scenario import PRESETS, Scenario
 
 FIXED_GRID_FIELDS: tuple[str, ...] = ("fs", "horizon")
@@ -55,7 +66,11 @@ MAX_RANGES = 16
 """At most this many ranges (``check_physical`` builds all 2^k corners)."""
 MARGIN_KEYS: tuple[str, ...] = ("pressure_margin", "stroke_margin", "current_limit")
 """Keys of a set file's ``[margins]`` table: fraction of Ps - Pr, mm, A."""
-TOP_KEYS: tuple[str, ...] = ("name", "ranges", "margins")
+TOP_KEYS: tuple[str, ...] = ("name", "ranges", "margins", "moves")
+MOVE_START = 0.5
+"""Start [s] of every move of a set (``move_scenario``) and of ``tuning.robustness``'s check moves."""
+HOLD_MIN = 1.0
+"""Least standing still [s] after a move for it to count (``fitting_moves``)."""
 
 
 @dataclass(frozen=True)
@@ -70,6 +85,8 @@ class UncertaintySet:
     ``corners`` and of the draws of ``sample``."""
     margins: DesignMargins = field(default_factory=DesignMargins)
     """Design margins held on every member (pressure fraction, stroke in mm, current limit in A)."""
+    moves: tuple[tuple[float, float], ...] = ()
+    """(distance [m], duration [s]) of the moves that hold still (module docstring); () for none."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name.strip():
@@ -101,6 +118,12 @@ class UncertaintySet:
             if lo == hi:
                 raise InputError(f"uncertainty set {self.name!r}: range of {name!r} is empty [{lo!r}, {hi!r}] "
                                  f"(allowed: lo < hi; a fixed value belongs in the scenario, --set {name}=VALUE)")
+        for item in self.moves:
+            ok = isinstance(item, tuple) and len(item) == 2 and all(
+                not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v) for v in item)
+            if not ok or item[0] == 0 or item[1] <= 0:
+                raise InputError(f"uncertainty set {self.name!r}: a move must be [distance m, duration s] with "
+                                 f"distance != 0 and duration > 0, got {list(item) if isinstance(item, tuple) else item!r}")
 
     @property
     def fields(self) -> tuple[str, ...]:
@@ -122,11 +145,14 @@ class UncertaintySet:
     def as_dict(self) -> dict:
         """Plain dict for JSON output: name, ranges (field -> [lo, hi]) and margins."""
         return {"name": self.name, "ranges": {n: [float(lo), float(hi)] for n, lo, hi in self.ranges},
-                "margins": self.margins.as_dict()}
+                "margins": self.margins.as_dict(), "moves": [[float(d), float(T)] for d, T in self.moves]}
 
     def toml_text(self) -> str:
         """The set as a TOML file that ``load_uncertainty`` reads back to an equal set."""
-        lines = [f"name = {_toml_string(self.name)}", "", "[ranges]"]
+        lines = [f"name = {_toml_string(self.name)}"]
+        if self.moves:
+            lines.append("moves = [" + ", ".join(f"[{float(d)!r}, {float(T)!r}]" for d, T in self.moves) + "]")
+        lines += ["", "[ranges]"]
         lines += [f"{n} = [{float(lo)!r}, {float(hi)!r}]" for n, lo, hi in self.ranges]
         m = self.margins
         lines += ["", "[margins]", f"pressure_margin = {float(m.pressure)!r}", f"stroke_margin = {float(m.stroke_mm)!r}"]
@@ -154,10 +180,12 @@ BUILTIN_SETS: dict[str, UncertaintySet] = {
         "practical",
         (("m", 5.6, 8.4), ("beta", 1.6e7, 2.4e7), ("Ct", 4e-12, 1.6e-11), ("kq", 2.583e-4, 3.157e-4),
          ("Ps", 1.8e6, 2.2e6), ("fb_amplitude", 0.0, 0.1)),
-        DesignMargins(pressure=0.05, stroke_mm=5.0)),
+        DesignMargins(pressure=0.05, stroke_mm=5.0), moves=((0.4, 0.75),)),
 }
 """Built-in sets. ``practical``: m +-20 %, beta +-20 %, Ct x0.5..x2, kq +-10 %, Ps +-10 % of Table I,
-a disturbance 0..10x Eq. 18's; 5 % pressure margin, 5 mm stroke margin, no current limit."""
+a disturbance 0..10x Eq. 18's; 5 % pressure margin, 5 mm stroke margin, no current limit (the issue's
+set), plus one move of +0.4 m in 0.75 s that then holds still (module docstring; none of the moves of
+``tuning.robustness``'s check, so that check stays one the tuning never sees)."""
 
 
 # ------------------------------------------------------------------------------------- members
@@ -207,6 +235,26 @@ def sample(scenario: Scenario, uset: UncertaintySet, n: int, seed: int) -> list[
     return [member(scenario, uset.values(row)) for row in draws(uset, n, seed)]
 
 
+def move_scenario(scenario: Scenario, distance: float, duration: float) -> Scenario:
+    """``scenario`` with its reference replaced by a quintic move of ``distance`` [m] over ``duration`` [s]
+    from its initial position at ``MOVE_START``, held to the end of its horizon."""
+    ref = PointToPointReference(distance=distance, duration=duration, time=MOVE_START, start=scenario.y0)
+    return dataclasses.replace(scenario, reference=ref)
+
+
+def fitting_moves(scenario: Scenario, uset: UncertaintySet) -> list[tuple[float, float]]:
+    """The moves of ``uset`` that fit ``scenario``'s horizon with at least ``HOLD_MIN`` of standing still
+    after them (a shorter horizon tests no hold: those moves are left out, and the callers say so)."""
+    return [(d, T) for d, T in uset.moves if MOVE_START + T + HOLD_MIN <= scenario.horizon]
+
+
+def move_members(scenario: Scenario, uset: UncertaintySet) -> list[Scenario]:
+    """Per move of ``fitting_moves`` (in order): the nominal plant, then every corner (``corners`` order), on
+    that move."""
+    plants = [scenario] + corners(scenario, uset)
+    return [move_scenario(m, d, T) for d, T in fitting_moves(scenario, uset) for m in plants]
+
+
 def check_physical(scenario: Scenario, uset: UncertaintySet) -> None:
     """InputError unless every corner of ``uset`` around ``scenario`` is a valid plant and scenario
     and the stroke margin stays below its stroke (enough for the whole box: module docstring)."""
@@ -220,6 +268,12 @@ def check_physical(scenario: Scenario, uset: UncertaintySet) -> None:
             msg = str(exc).removeprefix("uncertainty member ").removeprefix(shown + ": ")
             raise InputError(f"uncertainty set {uset.name!r}: the corner {shown} is not a physical plant of "
                              f"scenario {scenario.name!r}: {msg}") from None
+        for d, T in uset.moves:
+            limit = uset.margins.stroke_limit(m.params)
+            if abs(m.y0 + d) >= limit:
+                raise InputError(f"uncertainty set {uset.name!r}: the move [{d:g}, {T:g}] ends beyond the stroke of "
+                                 f"scenario {scenario.name!r} at the corner {shown} (allowed: |y0 + distance| < "
+                                 f"{limit:.6g} m, the stroke less its margin)")
 
 
 # ------------------------------------------------------------------------------------- loading
@@ -259,7 +313,13 @@ def parse_uncertainty(data: dict, name: str) -> UncertaintySet:
                            current_limit=None if "current_limit" not in margins else float(margins["current_limit"]))
     except InputError as exc:
         raise InputError(f"{where}: {exc}") from None
-    return UncertaintySet(label, tuple(items), dm)
+    moves = data.get("moves", [])
+    if not isinstance(moves, list) or not all(isinstance(mv, list) and len(mv) == 2 for mv in moves):
+        raise InputError(f"{where}: 'moves' must be a list of [distance m, duration s], got {moves!r}")
+    for mv in moves:
+        if any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in mv):
+            raise InputError(f"{where}: a move must be two numbers [distance m, duration s], got {mv!r}")
+    return UncertaintySet(label, tuple(items), dm, tuple((float(d), float(T)) for d, T in moves))
 
 
 def load_uncertainty(name_or_path: str | Path, scenario: Scenario | None = None) -> UncertaintySet:

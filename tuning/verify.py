@@ -258,8 +258,9 @@ def robustness_lines(rob: dict) -> list[str]:
     L += ["", "The nominal `tuned` sets ride the domain's bounds on the exact Table I plant; they are not meant "
               "to survive a plant off by 10 %, and the table says so. 'Other references': the nominal plant "
               "under moves of 0.3-0.5 m that hold still afterwards and a sine inside the stroke, none of which "
-              "the tuning sees; ok as in the Monte Carlo. A set tuned on the paper's sine alone need not carry "
-              "over. Details: `robustness.md`.", ""]
+              "the tuning sees (the nominal sets see the paper's sine only, the robust sets also their set's "
+              "move of +0.4 m in 0.75 s); ok as in the Monte Carlo. A set tuned on the paper's sine alone need "
+              "not carry over. Details: `robustness.md`.", ""]
     return L
 
 
