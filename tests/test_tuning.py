@@ -150,6 +150,18 @@ def test_resimulating_the_tables_gains_with_the_command_reproduces_the_mae(pd_ru
     assert json.loads(path.read_text())["mae_mm"] == pytest.approx(tuned["mae_mm"], rel=1e-9)
 
 
+def _inside_margins(member, gains, substeps: int, margins):
+    """Plain ``simulate`` of the PD ``gains`` on ``member`` (rk); asserts status ok and y, P1, P2 inside
+    ``margins`` on that member's own plant; returns the run."""
+    r = simulate(member, "pd", gains, integrator="rk", substeps=substeps)
+    assert r.status == "ok"
+    par = member.params
+    lo, hi = margins.pressure_bounds(par)
+    assert np.max(np.abs(r.y)) <= margins.stroke_limit(par)
+    assert lo <= np.min(r.P1) and np.max(r.P1) <= hi and lo <= np.min(r.P2) and np.max(r.P2) <= hi
+    return r
+
+
 def test_robust_set_holds_its_margins_on_every_member_and_costs_mae(tmp_path):
     """The robust PD of a 0.3 s run: every member of its check set, re-simulated by plain simulate (with
     the nominal sets' RK4 steps), stays 'ok' inside the practical margins and gives the reported worst
@@ -170,12 +182,7 @@ def test_robust_set_holds_its_margins_on_every_member_and_costs_mae(tmp_path):
     m = uset.margins
     worst = []
     for member in members:
-        r = simulate(member, "pd", rob["gains"], integrator="rk", substeps=report["settings"]["substeps"])
-        assert r.status == "ok"
-        par = member.params
-        lo, hi = m.pressure_bounds(par)
-        assert np.max(np.abs(r.y)) <= m.stroke_limit(par)
-        assert lo <= np.min(r.P1) and np.max(r.P1) <= hi and lo <= np.min(r.P2) and np.max(r.P2) <= hi
+        r = _inside_margins(member, rob["gains"], report["settings"]["substeps"], m)
         worst.append(r.metrics.mae_mm)
     assert max(worst) == pytest.approx(rob["worst_mae_mm"], rel=1e-9)
     # tuned with fewer RK4 steps, checked on every member with the nominal sets' steps
@@ -203,12 +210,7 @@ def test_robust_set_keeps_its_margins_on_the_moves_of_its_set(tmp_path):
     uset = load_uncertainty(str(path))
     m = uset.margins
     for member in move_members(Scenario(horizon=1.8), uset):
-        r = simulate(member, "pd", rob["gains"], integrator="rk", substeps=report["settings"]["substeps"])
-        assert r.status == "ok"
-        par = member.params
-        lo, hi = m.pressure_bounds(par)
-        assert np.max(np.abs(r.y)) <= m.stroke_limit(par)
-        assert lo <= np.min(r.P1) and np.max(r.P1) <= hi and lo <= np.min(r.P2) and np.max(r.P2) <= hi
+        r = _inside_margins(member, rob["gains"], report["settings"]["substeps"], m)
         assert abs(r.y_d[-1] - 0.3) < 1e-12  # the move, held
 
 

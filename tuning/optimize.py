@@ -266,8 +266,8 @@ def run(args, prep, log) -> dict:
             margins = _margins(args, prep["uncertainty"].margins) if robust else prep["margins"]
             members = _robust_members(sc, prep["uncertainty"], args.seed) if robust else (sc,)
             if robust:
-                skipped = [mv for mv in prep["uncertainty"].moves if mv not in fitting_moves(sc, prep["uncertainty"])]
-                for d, T in skipped:
+                kept = fitting_moves(sc, prep["uncertainty"])
+                for d, T in (mv for mv in prep["uncertainty"].moves if mv not in kept):
                     log(f"[{label} {ctrl}] move [{d:g} m, {T:g} s] of set {prep['uncertainty'].name!r} left out: it "
                         f"does not leave {HOLD_MIN:g} s of the {sc.horizon:g} s horizon to stand still")
             runs = min(args.runs, ROBUST_RUNS) if robust else args.runs
