@@ -163,6 +163,35 @@ def test_descent_probe_finds_the_hand_computed_fall_along_the_constraint_and_sto
     assert cliff["best_decrease_mm"] == pytest.approx(fall(1e-3), rel=1e-6)
 
 
+class WallProblem(QuadraticProblem):
+    """QuadraticProblem with a second constraint 0.605 - u0 <= 0 (a wall the probe's direction runs into)."""
+
+    def __init__(self, centres, b):
+        super().__init__(centres, b)
+        self.active_rows = np.array([0, 1])
+
+    def member_values(self, u, which=None, derivatives=True):
+        v = super().member_values(u, which, derivatives)
+        c = np.hstack([v.c, np.full((len(v.J), 1), 0.605 - u[0])])
+        dc = None if v.dc is None else np.concatenate([v.dc, np.tile([[[-1.0, 0.0]]], (len(v.J), 1, 1))], axis=1)
+        return Values(v.J, v.dJ, c, dc, v.qmax, v.ks)
+
+
+def test_descent_probe_names_the_constraint_it_runs_into():
+    """From p = (0.61, 0.39) - BACKOFF/2 along d = (-1, 1)/sqrt(2) (the wall is 0.0049 away, not near-active):
+    u0 = p0 - h/sqrt(2) meets 0.605 + BACKOFF first at the probe's step 1e-2, so the edge is the second
+    constraint (row 1: named ``y_min``) with c + BACKOFF from 0.605 + BACKOFF - p0 to that minus 1e-2/sqrt(2)."""
+    from tuning.problem import QUANTITIES
+
+    p = np.array([0.61, 0.39]) - BACKOFF / 2
+    probe = descent_probe(WallProblem([(0.8, 0.6)], 1.0), p)
+    assert probe["edge_step"] == 1e-2 and probe["best_step"] == 1e-3
+    assert probe["edge"] == QUANTITIES[1]
+    assert probe["edge_from"] == pytest.approx(0.605 + BACKOFF - p[0], rel=1e-9)
+    assert probe["edge_to"] == pytest.approx(0.605 + BACKOFF - p[0] + 1e-2 / np.sqrt(2), rel=1e-9)
+    assert descent_probe(CliffProblem([(0.8, 0.6)], 1.0), p)["edge"] == "non-finite"
+
+
 class _Rastrigin:
     """f(u) = 10 n + sum (x^2 - 10 cos(2 pi x)), x = 4 (u - 0.37): global minimum 0 at u = 0.37."""
 

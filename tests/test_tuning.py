@@ -324,3 +324,43 @@ def test_trust_check_reruns_every_member_with_the_check_loop_and_rejects_a_wrong
     assert ok["passed"], ok
     wrong = trust_check(cfg2, sc, gains, maes[0], margins, cfg8, members, 1.01 * max(maes))
     assert wrong["members_rel_diff"] == pytest.approx(1 - 1 / 1.01, rel=1e-6) and not wrong["passed"]
+
+
+def test_path_deviation_finds_the_largest_normalised_difference_and_where_it_is():
+    """Two hand-made runs on the paper plant (stroke s = V0/A1, span = Ps - Pr): the differences are y 0.001 s
+    at t_1, P1 0.01 span at t_2, P2 0.02 span at t_0; a run that stopped early gives None."""
+    from types import SimpleNamespace
+
+    from tuning.tuner import path_deviation
+
+    par = Scenario().params
+    s, span = par.stroke, par.Ps - par.Pr
+    t = np.array([0.0, 0.001, 0.002])
+    base = dict(status="ok", t=t, y=np.zeros(3), P1=np.full(3, 1e6), P2=np.full(3, 1e6))
+    a = SimpleNamespace(**base)
+    b = SimpleNamespace(**{**base, "y": np.array([0.0, 1e-3 * s, 0.0]), "P1": np.array([1e6, 1e6, 1e6 - 0.01 * span]),
+                           "P2": np.array([1e6 + 0.02 * span, 1e6, 1e6])})
+    d = path_deviation(a, b, par)
+    assert d["y_over_stroke"] == pytest.approx(1e-3, rel=1e-12)
+    assert d["P1_over_span"] == pytest.approx(0.01, rel=1e-9) and d["P2_over_span"] == pytest.approx(0.02, rel=1e-9)
+    assert d["worst"] == "P2" and d["worst_t_s"] == 0.0
+    assert path_deviation(a, SimpleNamespace(**{**base, "status": "invalid"}), par) is None
+
+
+def test_rk4_x8_leaves_its_stable_range_where_the_tuned_adrc_nears_the_stroke_end():
+    """The committed nominal ADRC answer (b0 = 1) comes within 1.2e-4 of the stroke at t = 0.27 s. Against
+    CVODES at rtol 1e-10 (the second integrator), RK4 with 8 steps per sample is off by a quarter of Ps - Pr
+    in P2 there while y agrees to 1e-5 of the stroke; with 32 steps P2 agrees to 1e-5. This is the cliff the
+    local phase meets (issue 8's note): the tuner's P2 constraint is evaluated on an unresolved trajectory."""
+    from tuning.tuner import path_deviation
+
+    sc = Scenario(horizon=0.5)
+    g = {"b0": 1.0, "k1": 190.63966339505438, "k2": 12.587796178986654, "beta1": 11.317696008039775,
+         "beta2": 20.029149551135546, "beta3": 0.5810769001880969, "Kp": 84620.06925842704, "Kd": 559.2452645525757}
+    cv = simulate(sc, "adrc", g, integrator="cvodes", rtol=1e-10, atol=1e-10)
+    assert 1 - np.max(np.abs(cv.y)) / sc.params.stroke < 2e-4
+    d8 = path_deviation(cv, simulate(sc, "adrc", g, integrator="rk", substeps=8), sc.params)
+    d32 = path_deviation(cv, simulate(sc, "adrc", g, integrator="rk", substeps=32), sc.params)
+    assert d8["P2_over_span"] > 0.1 and d8["worst"] == "P2" and 0.26 <= d8["worst_t_s"] <= 0.28
+    assert d8["y_over_stroke"] < 1e-4
+    assert d32["P2_over_span"] < 1e-5 and d32["y_over_stroke"] < 1e-7

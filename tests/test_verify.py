@@ -103,6 +103,15 @@ def test_quick_verify_writes_a_verdict_for_every_claim(tmp_path):
     for fig in data["figures"]:
         assert (tmp_path / "figures" / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "NOT the paper's model" in report
+    # every tuned set says how it ended, as tuned_gains.json has it
+    tuned = json.loads((tmp_path / "tuned_gains.json").read_text())
+    outcomes = {(r["controller"], r["label"]): r for r in data["tuning"]}
+    for s in tuned["gain_sets"]:
+        if s["label"] != "paper":
+            r = outcomes[(s["controller"], s["label"])]
+            assert r["converged"] == s["certificate"]["converged"]
+            line = next(x for x in report.splitlines() if x.startswith(f"| {s['controller']} | {s['label']} | "))
+            assert ("**NOT converged**" in line) != s["certificate"]["converged"]
     # the second run reuses the tuned gains written by the first (same settings)
     assert data["settings"]["tuned_settings"]["horizon_s"] == 1.0
 

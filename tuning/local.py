@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.optimize as so
 
-from .problem import DesignProblem, Values
+from .problem import QUANTITIES, DesignProblem, Values
 
 BACKOFF = 1e-4
 """Every constraint is solved as c + BACKOFF <= 0 (normalised: 195 Pa of pressure, 0.065 mm of stroke,
@@ -251,10 +251,13 @@ def descent_probe(problem: DesignProblem, u, member: int = 0) -> dict:
     (the direction a first-order method would take). Along it the values are computed at the steps
     ``PROBE_STEPS``: ``best_decrease_mm`` is the largest fall of J at a step that stays feasible
     (c + BACKOFF <= FEAS_TOL, finite), ``edge_step`` the first step that is not feasible or does not
-    descend (None: all do). On the paper scenario the ADRC answers' KKT residuals stay at 1e-2 .. 4
-    while this fall is at most a few 1e-3 mm: J falls at the predicted rate until the loop leaves the
-    domain one step further (a jump of J by hundreds of mm) or a strongly curved constraint is crossed.
-    It is a one-direction probe, evidence not proof: other directions are not tried."""
+    descend (None: all do), and ``edge`` what happens there: ``non-finite`` (the loop blows up),
+    ``no descent``, or the constraint violated most, with its value c + BACKOFF (normalised) at the answer
+    (``edge_from``) and at the edge step (``edge_to``). On the paper scenario the ADRC answers' KKT
+    residuals stay at 1e-2 .. 4 while this fall is at most a few 1e-3 mm: J falls at the predicted rate
+    until one step further a constraint far from its bound at the answer is crossed (a jump of hundreds
+    of mm, or of a tenth of the pressure span). It is a one-direction probe, evidence not proof: other
+    directions are not tried."""
     u = np.asarray(u, float)
     v = problem.member_values(u, [member])
     if not v.finite:
@@ -267,19 +270,27 @@ def descent_probe(problem: DesignProblem, u, member: int = 0) -> dict:
         q, _ = np.linalg.qr(np.array(rows).T)
         g = g - q @ (q.T @ g)
     slope = float(np.linalg.norm(g))
-    best, best_step, edge = 0.0, None, None
+    best, best_step, edge, why = 0.0, None, None, None
     if slope > 0:
         d = -g / slope
         for h in PROBE_STEPS:
             w = problem.member_values(np.clip(u + h * d, 0.0, 1.0), [member], derivatives=False)
             fall = float(v.J[0] - w.J[0]) if w.finite else -np.inf
-            if not (w.finite and float(np.max(w.c)) + BACKOFF <= FEAS_TOL and fall > 0):
-                edge = h
+            if not w.finite:
+                edge, why = h, {"edge": "non-finite"}
+                break
+            r = int(np.argmax(w.c[0]))
+            if float(w.c[0, r]) + BACKOFF > FEAS_TOL:
+                edge, why = h, {"edge": QUANTITIES[problem.active_rows[r]],
+                                "edge_from": float(v.c[0, r]) + BACKOFF, "edge_to": float(w.c[0, r]) + BACKOFF}
+                break
+            if fall <= 0:
+                edge, why = h, {"edge": "no descent"}
                 break
             if fall > best:
                 best, best_step = fall, h
     return {"direction": "projected steepest descent", "slope_mm": slope, "best_decrease_mm": best,
-            "best_step": best_step, "edge_step": edge}
+            "best_step": best_step, "edge_step": edge, **(why or {})}
 
 
 def kkt_residual(grad, A, slack, row_scale, gap_scale: float) -> tuple[float, np.ndarray]:
@@ -321,8 +332,6 @@ def certificate(problem: DesignProblem, u, members=(0,), iterations: int = 0, tr
     scale = max(1.0, abs(t))
     names = problem.active_rows
     cols, labels, slack = [], [], []
-    from .problem import QUANTITIES
-
     for mi, m in enumerate(members):
         for r, q in enumerate(names):
             g = v.dc[mi, r]

@@ -69,8 +69,17 @@ ROBUST_SAMPLES = 64
 """Seeded uniform samples of the uncertainty set added to its corners in the robust check set."""
 TUNING_SUBSTEPS = 8
 """RK4 steps per sample while tuning. Tuned loops ride the pressure bounds, where the valve term's
-sqrt has an unbounded derivative: with 4 substeps a longer search exploits the RK4 error (the
-winner then fails the 1e-4 CVODES check); 8 passes it on the paper scenario."""
+sqrt has an unbounded derivative, and the stroke end, where a chamber is almost empty: with 4
+substeps a longer search exploits the RK4 error (the winner then fails the 1e-4 CVODES check); 8
+pass that MAE check but not the pressures everywhere. The nominal winners of the paper scenario come
+within 1.2e-4 of the stroke end, where 8 steps leave RK4's stable range in the emptying chamber: their
+RK4 x8 runs differ from CVODES by 0.20 (PD, P1), 0.25 (ADRC, P2) and 0.34 (ADRC b0 free, P2) of Ps - Pr
+at single samples (with 12 steps 6e-3 .. 1e-2, 16 4e-5 .. 3e-4, 32 1e-6 .. 4e-6; ``check.path_deviation``
+of ``tuning.tuner.trust_check`` reports it, and such a winner is flagged). Measured with 16 for the default
+run: the nominal ADRC answers fall to 102.60 mm (b0 = 1) and 94.96 mm (b0 free), neither certified (KKT
+3.8e-3, 0.45), the b0-free one again 1.2e-3 of Ps - Pr off where it now meets the stroke end (the search
+finds the edge of whatever resolution it is given), and the run took 350 s instead of 224 s (the nominal
+ADRC sets' work 143 and 154 s against 60 and 65 s): over issue 8's 300 s, so 8 stays."""
 ROBUST_SUBSTEPS = 2
 """RK4 steps per sample while tuning a robust set. Its margins keep every feasible loop away from the
 pressure bounds and the stroke ends, where the RK4 error lives. Measured at the robust winners of the

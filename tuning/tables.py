@@ -35,7 +35,13 @@ def _cert(s):
 def _probe(p) -> str:
     if not p or p.get("best_decrease_mm") is None:
         return ""
-    return f"; steepest feasible descent gains {p['best_decrease_mm']:.1e} mm"
+    text = f"; steepest feasible descent gains {p['best_decrease_mm']:.1e} mm"
+    edge = p.get("edge")
+    if edge in ("non-finite", "no descent"):
+        text += f", at step {p['edge_step']:.0e} {'the loop blows up' if edge == 'non-finite' else 'it stops descending'}"
+    elif edge:
+        text += f", at step {p['edge_step']:.0e} {edge} crosses its bound"
+    return text
 
 
 def _agree(s):

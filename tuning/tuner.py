@@ -54,6 +54,13 @@ answers went ``invalid`` within twice the horizon on the nominal plant and faile
 with calls of 25 and 150 iterations per round the answers pass it (and the Monte Carlo check)."""
 NEW_PER_ROUND = 3
 """Members added to the active set per exchange round (the worst ones first)."""
+PATH_FLAG = 1e-3
+"""A winner whose tuning discretisation's y, P1 or P2 differs from CVODES's by more than this (normalised by the
+stroke or by Ps - Pr, at any sample; ``path_deviation``) is flagged. Not rejected: the trust check's CVODES run
+decides the domain and margins. Measured with 8 RK4 steps per sample: the nominal answers of the paper scenario
+reach 0.20 .. 0.34 of Ps - Pr where the piston comes within 1.2e-4 of the stroke end (8 steps leave RK4's
+stable range in the emptying chamber; 32 steps and CVODES agree to 4e-6), the robust sets (5 mm from the stroke
+end) 2e-8 (``tuning.optimize.TUNING_SUBSTEPS``)."""
 
 
 @dataclass
@@ -130,9 +137,25 @@ def _sim_inside(r, margins: DesignMargins, params) -> tuple[bool, float]:
     return worst <= 0, worst
 
 
+def path_deviation(fine, coarse, params) -> dict | None:
+    """Largest difference over the samples between two runs of one loop (e.g. CVODES and the tuner's RK4):
+    y over the stroke V0/A1 and P1, P2 over Ps - Pr, with the signal and time where the largest one is.
+    None when either run stopped early (the runs then differ in length and in status)."""
+    if fine.status != "ok" or coarse.status != "ok" or len(fine.y) != len(coarse.y):
+        return None
+    span = params.Ps - params.Pr
+    dev = {"y": np.abs(fine.y - coarse.y) / params.stroke, "P1": np.abs(fine.P1 - coarse.P1) / span,
+           "P2": np.abs(fine.P2 - coarse.P2) / span}
+    worst = max(dev, key=lambda k: float(np.max(dev[k])))
+    k = int(np.argmax(dev[worst]))
+    return {"y_over_stroke": float(np.max(dev["y"])), "P1_over_span": float(np.max(dev["P1"])),
+            "P2_over_span": float(np.max(dev["P2"])), "worst": worst, "worst_t_s": float(fine.t[k])}
+
+
 def trust_check(cfg, scenario, gains, mae_mm: float, margins: DesignMargins, check_cfg=None, members=(),
                 worst_mae_mm: float | None = None, compiled: bool = True, executor=None) -> dict:
     """CVODES at rtol 1e-10 agrees to TRUST_RTOL and stays inside; a LONG_FACTOR horizon stays inside.
+    Also recorded, not tested: ``path_deviation`` of the tuning discretisation (``cfg``) from that CVODES run.
 
     ``check_cfg``: the loop the long horizon is run with (default ``cfg``). With ``members`` (a robust
     answer, tuned with fewer RK4 steps than ``check_cfg``'s) every member is also re-run with
@@ -149,8 +172,10 @@ def trust_check(cfg, scenario, gains, mae_mm: float, margins: DesignMargins, che
     rl = simulate(long_sc, ctrl, g, check_cfg.mode, "rk", substeps=check_cfg.substeps)
     long_inside, long_excess = _sim_inside(rl, margins, scenario.params)
     passed = rel is not None and rel <= TRUST_RTOL and inside and long_inside
+    rt = simulate(scenario, ctrl, g, cfg.mode, "rk", substeps=cfg.substeps)
     out = {"integrator": "cvodes rtol=1e-10", "mae_mm": m, "status": r.status, "rel_diff": rel,
            "inside_margins": inside, "worst_excess": excess if np.isfinite(excess) else None,
+           "path_substeps": cfg.substeps, "path_deviation": path_deviation(r, rt, scenario.params),
            "long_horizon_s": long_sc.horizon, "long_substeps": check_cfg.substeps, "long_status": rl.status,
            "long_inside_margins": long_inside, "long_mae_mm": rl.metrics.mae_mm}
     if len(members) > 1:
@@ -294,6 +319,13 @@ def _finish(task: TuneTask, outs, executor, say) -> TuneResult:
     agree = 0
     if best is not None:
         agree = sum(1 for a in answers if a.inside and abs(a.score - best.score) <= AGREE_RTOL * best.score)
+        dev = (best.check or {}).get("path_deviation")
+        if dev and max(dev["y_over_stroke"], dev["P1_over_span"], dev["P2_over_span"]) > PATH_FLAG:
+            flags.append(f"{label}: the tuner's RK4 x{cfg.substeps} run of the winner differs from CVODES by "
+                         f"{max(dev['P1_over_span'], dev['P2_over_span']):.2g} of Ps - Pr in pressure and "
+                         f"{dev['y_over_stroke']:.2g} of the stroke in y ({dev['worst']} at t = {dev['worst_t_s']:.3f} s): "
+                         f"its path constraints there were computed on an unresolved trajectory (CVODES keeps it "
+                         f"inside the domain and margins)")
     return TuneResult(label, ctrl, space, margins, best, answers, granted, agree, flags,
                       busy + time.perf_counter() - t0)
 

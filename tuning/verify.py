@@ -264,6 +264,57 @@ def robustness_lines(rob: dict) -> list[str]:
     return L
 
 
+def tuning_outcomes(report: dict) -> list[dict]:
+    """How each tuned gain set of ``tuned_gains.json`` ended: certificate, agreement of the independent runs,
+    the descent probe of an uncertified answer, and how far the tuner's RK4 run is from CVODES."""
+    rows = []
+    for s in report["gain_sets"]:
+        if s["label"] == "paper":
+            continue
+        cert, dev = s.get("certificate") or {}, (s.get("check") or {}).get("path_deviation")
+        rows.append({"controller": s["controller"], "label": s["label"], "mae_mm": s["mae_mm"],
+                     "worst_mae_mm": s.get("worst_mae_mm"), "converged": cert.get("converged"),
+                     "optimality": cert.get("optimality"), "tolerance": cert.get("tolerance"),
+                     "termination": s.get("termination"), "agreement": s.get("agreement"),
+                     "probe": cert.get("probe"),
+                     "path_pressure": None if not dev else max(dev["P1_over_span"], dev["P2_over_span"]),
+                     "path_y": None if not dev else dev["y_over_stroke"],
+                     "path_at": None if not dev else f"{dev['worst']} at {dev['worst_t_s']:.3f} s",
+                     "path_substeps": (s.get("check") or {}).get("path_substeps")})
+    return rows
+
+
+def tuning_lines(rows: list[dict]) -> list[str]:
+    """The report's section on how each tuning answer ended (``tuning_outcomes``)."""
+    L = ["## Tuning: how each answer ended", "",
+         "From `tuned_gains.json`. Certificate: relative KKT residual of the smooth problem against its tolerance; "
+         "agreement: independent runs within 0.5 % of the winner; RK4 vs CVODES: the largest difference of the "
+         "tuner's run of the winner from CVODES at rtol 1e-10 at any sample (P1, P2 over Ps - Pr; y over the stroke).",
+         "", "| controller | gain set | MAE [mm] | certificate | agreement | RK4 vs CVODES: pressure, y |",
+         "|---|---|---|---|---|---|"]
+    for r in rows:
+        mae = _fmt(r["mae_mm"]) + ("" if r["worst_mae_mm"] is None else f" (worst {_fmt(r['worst_mae_mm'])})")
+        if r["converged"]:
+            cert = f"converged, KKT {r['optimality']:.1e} <= {r['tolerance']:.0e}"
+        else:
+            opt = "n/a" if r["optimality"] is None else f"{r['optimality']:.1e}"
+            cert = f"**NOT converged** ({r['termination']}), KKT {opt}"
+            p = r["probe"] or {}
+            if p.get("best_decrease_mm") is not None:
+                cert += f"; steepest feasible descent gains {p['best_decrease_mm']:.1e} mm"
+                if p.get("edge") not in (None, "non-finite", "no descent"):
+                    cert += f" until {p['edge']} crosses its bound"
+        a = r["agreement"]
+        agree = "n/a" if not a else f"{a['within_0.5%']}/{a['runs']}"
+        path = "n/a" if r["path_pressure"] is None else \
+            f"x{r['path_substeps']}: {r['path_pressure']:.1e}, {r['path_y']:.1e} ({r['path_at']})"
+        L.append(f"| {r['controller']} | {r['label']} | {mae} | {cert} | {agree} | {path} |")
+    L += ["", "A difference above 1e-3 of Ps - Pr means the tuner computed its pressure constraints on an unresolved "
+              "trajectory near the stroke end (the answer still stands: its CVODES run stays in the domain). "
+              "See `tuning.optimize.TUNING_SUBSTEPS` and issue 8's note.", ""]
+    return L
+
+
 def tuned_gains(report: dict, controller: str):
     entry = next((s for s in report["gain_sets"] if s["controller"] == controller and s["label"] == "tuned"), None)
     return None if entry is None else make_gains(controller, entry["gains"])
@@ -383,6 +434,8 @@ def render_report(v: dict) -> str:
                 f"{_fmt(e[m]['mae_mm'])}, {_fmt(e[m]['lag_ms'])}" for m in ("sampled", "continuous")]
         L.append(f"| {name} | {e['spectral_radius']:.5f} | {cell[0]} | {cell[1]} |")
     L += ["", "MAE of a run that stopped (`invalid`/`diverged`) uses only the samples before the stop.", ""]
+    if v.get("tuning"):
+        L += tuning_lines(v["tuning"])
     t2 = v["table2"]
     bw = t2["bandwidths"]
     L += ["## Table II", "",
@@ -502,6 +555,7 @@ def run(args, log) -> dict:
         "paper_values": PAPER,
         "claims": claims(numbers, zn, t2),
         "gain_sets": numbers,
+        "tuning": tuning_outcomes(tuned_report),
         "table2": t2,
         "plant_gains": plant_input_gains(sc),
         "b0_scan": scan,
