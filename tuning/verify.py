@@ -311,8 +311,13 @@ def tuning_lines(rows: list[dict]) -> list[str]:
         L.append(f"| {r['controller']} | {r['label']} | {mae} | {cert} | {agree} | {path} |")
     L += ["", "A difference above 1e-3 of Ps - Pr means the tuner computed its pressure constraints on an unresolved "
               "trajectory near the stroke end (the answer still stands: its CVODES run stays in the domain). "
-              "See `tuning.optimize.TUNING_SUBSTEPS` and issue 8's note.", ""]
-    return L
+              "See `tuning.optimize.TUNING_SUBSTEPS` and issue 8's note."]
+    once = [f"{r['controller']} {r['label']}" for r in rows if r["agreement"] and r["agreement"]["runs"] > 1
+            and r["agreement"]["within_0.5%"] < 2]
+    if once:
+        L += ["", f"Reached by one independent run only: {', '.join(once)}. Their MAE is the best value found once, "
+                  "an upper bound on what the gains can do, not yet a reproduced optimum."]
+    return L + [""]
 
 
 def tuned_gains(report: dict, controller: str):
