@@ -78,8 +78,9 @@ at single samples (with 12 steps 6e-3 .. 1e-2, 16 4e-5 .. 3e-4, 32 1e-6 .. 4e-6;
 of ``tuning.tuner.trust_check`` reports it, and such a winner is flagged). Measured with 16 for the default
 run: the nominal ADRC answers fall to 102.60 mm (b0 = 1) and 94.96 mm (b0 free), neither certified (KKT
 3.8e-3, 0.45), the b0-free one again 1.2e-3 of Ps - Pr off where it now meets the stroke end (the search
-finds the edge of whatever resolution it is given), and the run took 350 s instead of 224 s (the nominal
-ADRC sets' work 143 and 154 s against 60 and 65 s): over issue 8's 300 s, so 8 stays."""
+finds the edge of whatever resolution it is given), and the run took 350 s with its new kernels compiled
+(217 s with 8, kernels cached); the nominal ADRC sets' work alone went from 62 and 64 s to 143 and 154 s, which
+puts the default run over issue 8's 300 s, so 8 stays."""
 ROBUST_SUBSTEPS = 2
 """RK4 steps per sample while tuning a robust set. Its margins keep every feasible loop away from the
 pressure bounds and the stroke ends, where the RK4 error lives. Measured at the robust winners of the
