@@ -6,7 +6,7 @@
 #       extension: .py
 #       format_name: percent
 #       format_version: '1.3'
-#       jupytext_version: 1.19.7
+#       jupytext_version: 1.19.8
 #   kernelspec:
 #     display_name: Python 3 (ipykernel)
 #     language: python
@@ -209,3 +209,45 @@ ax.set_ylabel("controller bandwidth w_c [rad/s]")
 ax.set_title(f"ADRC bandwidth family on the paper scenario, {LANDSCAPE_HORIZON:g} s")
 ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=3, fontsize=8)
 fig.tight_layout()
+
+# %% [markdown]
+# ## How the committed answers ended, and where the tuner's RK4 is not resolved
+#
+# Each tuned set of `results/tuned_gains.json` with its certificate, the agreement of its independent
+# runs and `check.path_deviation`: the largest difference of the tuner's RK4 run from CVODES (rtol 1e-10)
+# at any sample, pressures over Ps - Pr. The nominal winners bring the piston within about 1e-4 of the
+# stroke end; there the chamber is almost empty and 8 RK4 steps per sample no longer follow its pressure.
+# Below: P2 of the nominal ADRC set around that moment, the tuner's RK4 x8 against RK4 x32 and CVODES
+# (re-run here on the first 0.5 s).
+
+# %%
+for s in committed["gain_sets"]:
+    if s["label"] == "paper":
+        continue
+    c, dev = s["certificate"], s["check"].get("path_deviation")
+    path = "n/a (a run stopped)" if dev is None else \
+        f"{max(dev['P1_over_span'], dev['P2_over_span']):.1e} of Ps - Pr ({dev['worst']} at {dev['worst_t_s']:.3f} s)"
+    print(f"{s['controller']:4s} {s['label']:8s} MAE {s['mae_mm']:7.2f} mm, "
+          f"{'converged' if c['converged'] else 'NOT converged'} (KKT {c['optimality']:.1e}), "
+          f"{s['agreement']['within_0.5%']}/{s['agreement']['runs']} runs agree, "
+          f"RK4 x{s['check']['path_substeps']} vs CVODES: {path}")
+sc_end = PRESETS["paper"].with_horizon(0.5)
+ends = {"RK4 x8 (the tuner's)": simulate(sc_end, "adrc", tuned, integrator="rk", substeps=8),
+        "RK4 x32": simulate(sc_end, "adrc", tuned, integrator="rk", substeps=32),
+        "CVODES rtol 1e-10": simulate(sc_end, "adrc", tuned, integrator="cvodes", rtol=1e-10, atol=1e-10)}
+near = slice(255, 290)  # samples around t = 0.27 s
+fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+for name, r in ends.items():
+    ax1.plot(r.t[near], 1e-6 * r.P2[near], ".-", label=name)
+ax1.axhline(1e-6 * sc_end.params.Pr, color="r", ls=":", lw=1)
+ax1.set_xlabel("t [s]")
+ax1.set_ylabel("P2 [MPa]")
+ax1.legend(fontsize=8)
+r = ends["CVODES rtol 1e-10"]
+ax2.semilogy(r.t[near], 1 - np.abs(r.y[near]) / sc_end.params.stroke, "k.-")
+ax2.set_xlabel("t [s]")
+ax2.set_ylabel("1 - |y| / stroke (CVODES)")
+fig.tight_layout()
+gap = {k: float(np.max(np.abs(v.P2 - r.P2)) / (sc_end.params.Ps - sc_end.params.Pr)) for k, v in ends.items()}
+print({k: f"{v:.1e}" for k, v in gap.items()})
+assert gap["RK4 x8 (the tuner's)"] > 0.1 > 1e-5 > gap["RK4 x32"]
