@@ -40,7 +40,7 @@ from tuning.limits import stroke_bound_samples
 from ehss_sym.margins import DesignMargins
 from tuning.objective import TuningProblem
 from tuning.space import SearchSpace
-from tuning.tuner import tune
+from tuning.tuner import path_deviation, tune
 from tuning.verify import landscape_grid
 
 # tuning.verify imports tuning.figures, which selects the Agg backend: inline figures again in Jupyter
@@ -248,6 +248,6 @@ ax2.semilogy(r.t[near], 1 - np.abs(r.y[near]) / sc_end.params.stroke, "k.-")
 ax2.set_xlabel("t [s]")
 ax2.set_ylabel("1 - |y| / stroke (CVODES)")
 fig.tight_layout()
-gap = {k: float(np.max(np.abs(v.P2 - r.P2)) / (sc_end.params.Ps - sc_end.params.Pr)) for k, v in ends.items()}
+gap = {k: path_deviation(r, v, sc_end.params)["P2_over_span"] for k, v in ends.items()}
 print({k: f"{v:.1e}" for k, v in gap.items()})
 assert gap["RK4 x8 (the tuner's)"] > 0.1 > 1e-5 > gap["RK4 x32"]

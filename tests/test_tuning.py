@@ -344,7 +344,12 @@ def test_path_deviation_finds_the_largest_normalised_difference_and_where_it_is(
     assert d["y_over_stroke"] == pytest.approx(1e-3, rel=1e-12)
     assert d["P1_over_span"] == pytest.approx(0.01, rel=1e-9) and d["P2_over_span"] == pytest.approx(0.02, rel=1e-9)
     assert d["worst"] == "P2" and d["worst_t_s"] == 0.0
-    assert path_deviation(a, SimpleNamespace(**{**base, "status": "invalid"}), par) is None
+    # a run that stopped holds only its valid samples (here the first two)
+    stopped = SimpleNamespace(**{**base, "status": "invalid", **{k: base[k][:2] for k in ("t", "y", "P1", "P2")}})
+    assert path_deviation(a, stopped, par) is None and path_deviation(stopped, a, par) is None
+    # a longer run is compared on the samples of the shorter one
+    longer = SimpleNamespace(**{k: (np.append(v, 5.0) if isinstance(v, np.ndarray) else v) for k, v in vars(b).items()})
+    assert path_deviation(a, longer, par) == d
 
 
 def test_rk4_x8_leaves_its_stable_range_where_the_tuned_adrc_nears_the_stroke_end():

@@ -29,10 +29,11 @@ def _cert(s):
         return None
     return f"{'converged' if c['converged'] else 'NOT converged'} (KKT {c['optimality']:.1e} <= {c['tolerance']:.0e})" \
         if c["converged"] else ("NOT converged (KKT " + ("n/a" if c["optimality"] is None else f"{c['optimality']:.1e}")
-                                + _probe(c.get("probe")) + ")")
+                                + probe_text(c.get("probe")) + ")")
 
 
-def _probe(p) -> str:
+def probe_text(p) -> str:
+    """What an uncertified answer's descent probe found (``tuning.local.descent_probe``), as '; ...' text."""
     if not p or p.get("best_decrease_mm") is None:
         return ""
     text = f"; steepest feasible descent gains {p['best_decrease_mm']:.1e} mm"

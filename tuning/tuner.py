@@ -138,14 +138,16 @@ def _sim_inside(r, margins: DesignMargins, params) -> tuple[bool, float]:
 
 
 def path_deviation(fine, coarse, params) -> dict | None:
-    """Largest difference over the samples between two runs of one loop (e.g. CVODES and the tuner's RK4):
-    y over the stroke V0/A1 and P1, P2 over Ps - Pr, with the signal and time where the largest one is.
-    None when either run stopped early (the runs then differ in length and in status)."""
-    if fine.status != "ok" or coarse.status != "ok" or len(fine.y) != len(coarse.y):
+    """Largest difference over the samples of ``fine`` between two runs of one loop (e.g. CVODES and the
+    tuner's RK4): y over the stroke V0/A1 and P1, P2 over Ps - Pr, with the signal and time where the largest
+    one is. ``coarse`` may run longer (its first samples are compared: a run over a longer horizon). None
+    when ``fine`` stopped early or ``coarse`` stopped within ``fine``'s samples (its arrays are then shorter)."""
+    n = len(fine.y)
+    if fine.status != "ok" or len(coarse.y) < n:
         return None
     span = params.Ps - params.Pr
-    dev = {"y": np.abs(fine.y - coarse.y) / params.stroke, "P1": np.abs(fine.P1 - coarse.P1) / span,
-           "P2": np.abs(fine.P2 - coarse.P2) / span}
+    dev = {"y": np.abs(fine.y - coarse.y[:n]) / params.stroke, "P1": np.abs(fine.P1 - coarse.P1[:n]) / span,
+           "P2": np.abs(fine.P2 - coarse.P2[:n]) / span}
     worst = max(dev, key=lambda k: float(np.max(dev[k])))
     k = int(np.argmax(dev[worst]))
     return {"y_over_stroke": float(np.max(dev["y"])), "P1_over_span": float(np.max(dev["P1"])),
@@ -172,7 +174,8 @@ def trust_check(cfg, scenario, gains, mae_mm: float, margins: DesignMargins, che
     rl = simulate(long_sc, ctrl, g, check_cfg.mode, "rk", substeps=check_cfg.substeps)
     long_inside, long_excess = _sim_inside(rl, margins, scenario.params)
     passed = rel is not None and rel <= TRUST_RTOL and inside and long_inside
-    rt = simulate(scenario, ctrl, g, cfg.mode, "rk", substeps=cfg.substeps)
+    # the long run's first samples are the tuning loop's own run when the two loops agree (bit for bit)
+    rt = rl if check_cfg == cfg else simulate(scenario, ctrl, g, cfg.mode, "rk", substeps=cfg.substeps)
     out = {"integrator": "cvodes rtol=1e-10", "mae_mm": m, "status": r.status, "rel_diff": rel,
            "inside_margins": inside, "worst_excess": excess if np.isfinite(excess) else None,
            "path_substeps": cfg.substeps, "path_deviation": path_deviation(r, rt, scenario.params),

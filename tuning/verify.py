@@ -39,7 +39,7 @@ from ehss_sym.scenario import preset
 from ehss_sym.simulation import simulate
 
 from . import figures, optimize, report_extra
-from .tables import TABLE_FILES
+from .tables import TABLE_FILES, probe_text
 from .bandwidth import adrc_from_bandwidths, bandwidths_of
 from .limits import stroke_bound_closed_form, stroke_bound_samples
 from .robustness import OUTPUT_FILES as ROBUSTNESS_FILES
@@ -298,12 +298,7 @@ def tuning_lines(rows: list[dict]) -> list[str]:
             cert = f"converged, KKT {r['optimality']:.1e} <= {r['tolerance']:.0e}"
         else:
             opt = "n/a" if r["optimality"] is None else f"{r['optimality']:.1e}"
-            cert = f"**NOT converged** ({r['termination']}), KKT {opt}"
-            p = r["probe"] or {}
-            if p.get("best_decrease_mm") is not None:
-                cert += f"; steepest feasible descent gains {p['best_decrease_mm']:.1e} mm"
-                if p.get("edge") not in (None, "non-finite", "no descent"):
-                    cert += f" until {p['edge']} crosses its bound"
+            cert = f"**NOT converged** ({r['termination']}), KKT {opt}" + probe_text(r["probe"])
         a = r["agreement"]
         agree = "n/a" if not a else f"{a['within_0.5%']}/{a['runs']}"
         path = "n/a" if r["path_pressure"] is None else \
