@@ -359,7 +359,7 @@ def deferred_signals(signums=(signal.SIGINT, signal.SIGTERM)):
         for s, handler in old.items():
             signal.signal(s, signal.SIG_DFL if handler is None else handler)
         if pending:
-            os.kill(os.getpid(), pending[0])  # delivered to the restored handler
+            signal.raise_signal(pending[0])  # to the restored handler, in this thread (os.kill may pick another)
 
 
 def _clean_stale(directory: str) -> None:

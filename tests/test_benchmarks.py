@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from benchmarks.__main__ import OPEN_LOOP, load_cases, open_loop_row
 from ehss_sym.simulation import resolve_scenario
@@ -37,3 +38,92 @@ def test_open_loop_row_converges_to_cvodes_with_the_steps():
     assert d["rk1"] > 1e-10 and d["rk8"] < 1e-11
     assert d["adaptive_1e-08"] < 1e-10
     assert row["cvodes_1e-10_rel_diff"] < 1e-9
+
+
+def _study_stepper(method):
+    """The study's step on a 4-state test ODE with known solutions (i held, here a rate):
+    x0' = -x0^2 (1/(1+t)), x1' = cos t (sin t), x2' = i x2 (e^{i t}), x3' = L (x3 - cos t) - sin t (cos t), L = -5."""
+    import casadi as ca
+
+    from benchmarks import integrators as I
+
+    lam = -5.0
+
+    def f(x, i, t):
+        return ca.vertcat(-x[0] ** 2, ca.cos(t), i * x[2], lam * (x[3] - ca.cos(t)) - ca.sin(t))
+
+    x, i, t, h = ca.SX.sym("x", 4), ca.SX.sym("i"), ca.SX.sym("t"), ca.SX.sym("h")
+    jac = ca.Function("J", [x, i, t], [ca.jacobian(f(x, i, t), x), ca.jacobian(f(x, i, t), t)])
+    if method == "embedded3":
+        out = I.embedded_step(f, x, i, t, h)[1]
+    else:
+        out = I.method_step(method, f, jac, x, i, t, h)
+    return ca.Function("step", [x, i, t, h], [out])
+
+
+def _global_error(method, n, T=1.0, rate=-0.7):
+    step = _study_stepper(method)
+    x, h = np.array([1.0, 0.0, 1.0, 1.0]), T / n
+    for k in range(n):
+        x = np.array(step(x, rate, k * h, h), float).ravel()
+    exact = np.array([1 / (1 + T), np.sin(T), np.exp(rate * T), np.cos(T)])
+    return np.max(np.abs(x - exact))
+
+
+@pytest.mark.parametrize("method, order", [("rk4", 4), ("dp5", 5), ("ros2", 2), ("embedded3", 3)])
+def test_study_integrators_converge_at_their_order(method, order):
+    """Global error on exact solutions falls as h^order: log2 of the ratio between 20 and 40 steps."""
+    e1, e2 = _global_error(method, 20), _global_error(method, 40)
+    assert abs(np.log2(e1 / e2) - order) < 0.3, (e1, e2)
+
+
+def test_ros2_stays_on_a_stiff_solution_where_rk4_explodes():
+    """x' = L (x - cos t) - sin t with L = -1e6 and h = 0.01 (h L = -1e4): L-stable ROS2 stays within
+    1e-3 of cos t over 100 steps; RK4 (stable only for |h L| < 2.8) blows up."""
+    import casadi as ca
+
+    from benchmarks import integrators as I
+
+    def f(x, i, t):
+        return ca.vertcat(0 * x[0], 0 * x[1], 0 * x[2], -1e6 * (x[3] - ca.cos(t)) - ca.sin(t))
+
+    x, i, t, h = ca.SX.sym("x", 4), ca.SX.sym("i"), ca.SX.sym("t"), ca.SX.sym("h")
+    jac = ca.Function("J", [x, i, t], [ca.jacobian(f(x, i, t), x), ca.jacobian(f(x, i, t), t)])
+    ros2 = ca.Function("ros2", [x, i, t, h], [I.ros2_step(f, jac, x, i, t, h)])
+    rk4 = ca.Function("rk4", [x, i, t, h], [I.explicit_step(f, x, i, t, h, I.RK4)])
+    a = b = np.array([0.0, 0.0, 0.0, 1.0])
+    for k in range(100):
+        a = np.array(ros2(a, 0, k * 0.01, 0.01), float).ravel()
+        b = np.array(rk4(b, 0, k * 0.01, 0.01), float).ravel()
+    assert abs(a[3] - np.cos(1.0)) < 1e-3
+    assert not abs(b[3]) < 1e10
+
+
+@pytest.mark.parametrize("ctrl", ["pd", "adrc"])
+def test_study_rk4_loop_is_the_simulate_loop(ctrl):
+    """The study's own sampled loop with RK4 gives simulate's RK4 MAE (the same discretisation written
+    apart), so its DP5 and ROS2 columns differ from the RK4 ones by the integrator only."""
+    from benchmarks import integrators as I
+    from benchmarks.__main__ import GAINS, cfg_of
+    from ehss_sym import simulate
+    from ehss_sym.fastpath import KernelSpec, reference_samples
+
+    sc = resolve_scenario("paper", 0.3)
+    g = GAINS[ctrl]
+    yd = reference_samples(KernelSpec(sc, cfg_of(sc, ctrl, 1), "metrics"))
+    for n in (2, 4):
+        mae, n_valid = I.run_mae(sc, I.closed_loop_run(sc, ctrl, g, "rk4", n), yd)
+        ref = simulate(sc, ctrl, g, integrator="rk", substeps=n)
+        assert n_valid == len(ref.t) - 1 == sc.n_samples
+        assert abs(mae / ref.metrics.mae_mm - 1) < 1e-12
+
+
+def test_study_out_file_is_refused_before_any_work(tmp_path, monkeypatch, capsys):
+    import benchmarks.integrators as bi
+
+    monkeypatch.setattr(bi, "measure", lambda log: pytest.fail("measured despite a bad --out"))
+    f = tmp_path / "file"
+    f.write_text("x")
+    assert bi.main(["--out", str(f)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--out" in err[0] and "not an existing directory" in err[0]

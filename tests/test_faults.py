@@ -249,6 +249,7 @@ def test_failure_while_staging_leaves_the_old_set(tmp_path, monkeypatch):
 def test_sigint_during_the_replace_phase_is_deferred_until_the_set_is_complete(tmp_path, monkeypatch):
     """A SIGINT arriving between two renames: every file is replaced, THEN KeyboardInterrupt."""
     seed_old(tmp_path)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # an ignored SIGINT stays ignored
     real_replace, n = os.replace, []
 
     def replace(src, dst):
