@@ -336,14 +336,17 @@ def vm_kernel(spec) -> ca.Function:
 
 def kernel_source(spec) -> str:
     """C source of the compiled adaptive kernel: the five Functions plus the loop driver."""
-    from .fastpath import reference_samples
+    from .fastpath import early_exit, metrics_tail_functions, reference_samples
 
     parts = adaptive_functions(spec)
-    fns, nz, nx, ns = parts["fns"], parts["nz"], parts["nx"], parts["ns"]
+    fns, nz, nx, ns = dict(parts["fns"]), parts["nz"], parts["nx"], parts["ns"]
     cfg = spec.cfg
     name = spec.label
+    exit_early = early_exit(spec)
+    if exit_early:  # fastpath.EARLY_EXIT: Z = (X, i, acc), the accumulators from nx + 1 on
+        fns["frozen"], fns["tail"] = metrics_tail_functions(spec, nx + 1)
     cg = ca.CodeGenerator(name, {"with_header": False, "with_export": True})
-    order = [k for k in ("ctrl", "trial", "sub", "acc", "finish", "init") if fns[k] is not None]
+    order = [k for k in ("ctrl", "trial", "sub", "acc", "finish", "init", "frozen", "tail") if fns.get(k) is not None]
     cname = {k: f"{name}_{k}" for k in order}
     for k in order:
         f = fns[k]
@@ -378,6 +381,20 @@ def kernel_source(spec) -> str:
         second = f"      if ({name}_run(2 * n, zb, zb + {nx}, sc[0], p, xb, xt, sc, a, r, iw, ws)) return 1;"
         accept = "    for (q = 0; q < 4; ++q) zb[q] = xb[q];"
     dead = f"!(zb[{parts['alive']}] > 0)" if parts["alive"] is not None else "0"
+    if exit_early:  # the run has stopped and its plant is frozen: only the surrogate's terms are left
+        check = f"""
+    a[0] = za; a[1] = p; r[0] = &frz;
+    if ({cname['frozen']}(a, r, iw, ws, 0)) return 1;
+    if (frz != 0) break;"""
+        tail = f"""
+  for (++k; k < {cfg.n_samples}; ++k) {{
+    a[0] = za; a[1] = {name}_YD + k; a[2] = p; r[0] = zb;
+    if ({cname['tail']}(a, r, iw, ws, 0)) return 1;
+    tmp = za; za = zb; zb = tmp;
+    total += (casadi_real)(2 * {cfg.substeps});
+  }}"""
+    else:
+        check = tail = ""
     return "\n".join([cg.dump(), "", *sp, f"""
 static const casadi_int* {name}_sp_ins[{nin}] = {{{', '.join(f'{name}_sp_in{k}' for k in range(nin))}}};
 static const casadi_int* {name}_sp_outs[{nout}] = {{{', '.join(f'{name}_sp_out{k}' for k in range(nout))}}};
@@ -422,11 +439,11 @@ CASADI_SYMBOL_EXPORT int {name}(const casadi_real** arg, casadi_real** res, casa
   casadi_real** r = res + {nout};
   casadi_real *za = w, *zb = w + {nz}, *zc = w + {2 * nz}, *zd = w + {3 * nz}, *zr = zc;
   casadi_real *xa = w + {4 * nz}, *xb = xa + 4, *xt = xb + 8, *sc = xt + 4;
-  casadi_real *ws = sc + 5, *tmp, err = 0, total = 0;
+  casadi_real *ws = sc + 5, *tmp, err = 0, total = 0, frz = 0;
   const casadi_real* src_;
   casadi_int k, j, n, lev, lev0 = 0, q, dead;
   casadi_real scales[2]; /* s = V0/A1, span = Ps - Pr; sc = (tk, t, h, t_trial, h_trial) */
-  (void)zd; (void)src_; (void)zr; (void)j; (void)tmp;
+  (void)zd; (void)src_; (void)zr; (void)j; (void)tmp; (void)frz;
   a[0] = p; r[0] = za; r[1] = scales;
   if ({cname['init']}(a, r, iw, ws, 0)) return 1;
   for (k = 0; k < {cfg.n_samples}; ++k) {{
@@ -454,8 +471,8 @@ CASADI_SYMBOL_EXPORT int {name}(const casadi_real** arg, casadi_real** res, casa
     total += (casadi_real)(2 * n);
 {accept}
     a[0] = zb; a[1] = {name}_YD + k; a[2] = p; r[0] = za;
-    if ({cname['acc']}(a, r, iw, ws, 0)) return 1;
-  }}
+    if ({cname['acc']}(a, r, iw, ws, 0)) return 1;{check}
+  }}{tail}
   a[0] = za; a[1] = g; a[2] = p;
   for (k = 0; k < {nfin}; ++k) r[k] = res[k];
   if ({cname['finish']}(a, r, iw, ws, 0)) return 1;

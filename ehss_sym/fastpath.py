@@ -27,6 +27,7 @@ Kernels (``kind``):
 - ``metrics``: Z = (X, sum sqrt(e^2 + eps^2), sum |e|, valid samples, alive, stop reason,
   extremes of y, P1, P2 over the valid samples, max |i|). Output ``stats`` (see ``METRIC_NAMES``):
   what ``ehss_sym.batch`` needs to give MAE and status as ``simulate`` does (R8), with no trajectory.
+  Compiled, it stops stepping a run whose plant is frozen after a stop (``EARLY_EXIT``; same bits).
 
 With ``KernelSpec.param_input`` the kernel takes the parameter vector p (``plant.P_NAMES``) as a
 second input ``p`` instead of folding the scenario's numbers in: one kernel per structure
@@ -54,7 +55,7 @@ from .closedloop import LoopConfig, loop_sample, sample_times
 from .controllers import controller_step, initial_controller_state
 from .errors import InputError
 from .integrators import make_step
-from .plant import P_NAMES, parameter_vector, plant_ode, reference, unpack
+from .plant import P_NAMES, chamber_volumes, parameter_vector, plant_ode, reference, unpack
 from .scenario import Scenario
 
 CACHE_ENV = "EHSS_CACHE_DIR"
@@ -83,6 +84,14 @@ KS_RHO = 200.0
 """Default KS sharpness: KS - max q <= log(5000)/200 = 0.043 on a 5 s run at 1 kHz."""
 SENS_METHODS: tuple[str, ...] = ("auto", "forward", "plant_jacobian")
 CONSTRAINT_NAMES: tuple[str, ...] = ("y_max", "y_min", "P1_max", "P1_min", "P2_max", "P2_min")
+EARLY_EXIT = True
+"""Compiled ``metrics`` kernels (fixed or adaptive substeps) stop stepping a run once it has stopped and its plant
+is frozen (finite, a chamber volume <= 0: the right-hand side is zero there, so the plant state stays the
+same bit for bit). The remaining samples only add their sqrt(e^2 + eps^2) to the surrogate, through
+``metrics_tail`` (the ``metrics_acc`` expression itself; an adaptive kernel also counts the 2 n0 substeps
+a stopped sample takes), so every output is the same bit for bit.
+Measured: 31 % of the samples of an ADRC global phase of ``tuning.optimize`` come after a stop (34 % of
+its runs stop, at a tenth of the horizon on average); 7 % in the benchmark's batch of 1024 PD sets."""
 
 
 @dataclass
@@ -542,6 +551,36 @@ def metrics_acc_step(spec: KernelSpec, nx: int) -> ca.Function:
     return f
 
 
+def early_exit(spec: KernelSpec) -> bool:
+    """Whether the compiled kernel of ``spec`` has the early exit of ``EARLY_EXIT``."""
+    return EARLY_EXIT and spec.kind == "metrics" and getattr(spec.scenario, "has_chambers", True)
+
+
+def metrics_tail_functions(spec: KernelSpec, offset: int) -> tuple[ca.Function, ca.Function]:
+    """(``metrics_frozen(Z) -> 1/0``, ``metrics_tail(Z, yd_next) -> Z_next``) of a ``metrics`` kernel whose
+    Z holds the loop state X then, from ``offset`` on, the accumulators (both Functions take a last input
+    p with ``param_input``): the run has stopped (alive = 0) and its plant is finite with a chamber
+    volume <= 0, as ``plant_rhs`` decides; the tail adds one sample to the accumulators with the state
+    held (``EARLY_EXIT``)."""
+    spec = spec.structure()
+    nx = len(spec.cfg.state_names)
+    p_in, p = kernel_parameters(spec)
+    q = unpack(p)
+    Z, ydn = ca.SX.sym("Z", offset + METRICS_ACC), ca.SX.sym("yd_next")
+    V1, V2 = chamber_volumes(Z[0], q["V0"], q["A1"])
+    finite = ca.SX(1)
+    for k in range(4):
+        finite = ca.logic_and(finite, ca.fabs(Z[k]) < np.inf)
+    frozen = ca.logic_and(ca.logic_not(Z[offset + 3] > 0),
+                          ca.logic_and(finite, ca.logic_not(ca.logic_and(V1 > 0, V2 > 0))))
+    tail = ca.vertcat(Z[:offset], metrics_acc_step(spec, nx)(Z[offset:], Z[:nx], 0, ydn, p))
+    pin, pname = ([p_in], ["p"]) if spec.param_input else ([], [])
+    f_frozen = ca.Function("metrics_frozen", [Z] + pin, [frozen], ["Z"] + pname, ["frozen"], {"cse": True})
+    f_tail = ca.Function("metrics_tail", [Z, ydn] + pin, [tail], ["Z", "yd_next"] + pname, ["Z_next"], {"cse": True})
+    assert not f_frozen.has_free() and not f_tail.has_free()
+    return f_frozen, f_tail
+
+
 def metrics_acc0(X0: list) -> list:
     """Initial accumulators of the ``metrics`` kernel (extremes start at the t_0 values)."""
     return [0.0, 0.0, 0.0, 1.0, 0.0] + [X0[0], X0[0], X0[2], X0[2], X0[3], X0[3]] + [0.0]
@@ -705,7 +744,11 @@ def kernel_source(spec: KernelSpec) -> str:
     cfg = spec.cfg
     cg = ca.CodeGenerator(name, {"with_header": False, "with_export": True})
     step_n, fin_n, init_n = f"{name}_step", f"{name}_finish", f"{name}_init"
+    frz_n, tail_n = f"{name}_frozen", f"{name}_tail"
     parts = [(step, step_n), (finish, fin_n)] + ([(Z0, init_n)] if spec.param_input else [])
+    exit_early = early_exit(spec)
+    if exit_early:
+        parts += list(zip(metrics_tail_functions(spec, len(cfg.state_names)), (frz_n, tail_n)))
     for f, fname in parts:
         cg.add(ca.Function(fname, f.sx_in(), f.call(f.sx_in()), f.name_in(), f.name_out(), {"cse": True}))
     nz, nout = step.size1_in(0), finish.n_out()
@@ -721,18 +764,31 @@ def kernel_source(spec: KernelSpec) -> str:
         sp_in = f"i == 0 ? {name}_sp_g : i == 1 ? {name}_sp_p : 0"
         name_in = 'i == 0 ? "g" : i == 1 ? "p" : 0'
         p_decl, p_arg, p_fin = "  const casadi_real* p = arg[1];\n", " a[4] = p;", " a[2] = p;"
-        work3 = f"""  casadi_int a3, r3, i3, w3;
-  {init_n}_work(&a3, &r3, &i3, &w3);
-  if (a3 > a1) a1 = a3;
-  if (r3 > r1) r1 = r3;
-  if (i3 > i1) i1 = i3;
-  if (w3 > w1) w1 = w3;
-"""
+        p_frz, p_tail = " a[1] = p;", " a[2] = p;"
     else:
         lines.append(f"static const casadi_real {name}_Z0[{nz}] = {{{', '.join(_c_double(v) for v in Z0)}}};")
         init_c = f"  for (k = 0; k < {nz}; ++k) za[k] = {name}_Z0[k];"
         sp_in, name_in = f"i == 0 ? {name}_sp_g : 0", 'i == 0 ? "g" : 0'
-        p_decl, p_arg, p_fin, work3 = "", "", "", ""
+        p_decl, p_arg, p_fin, p_frz, p_tail = "", "", "", "", ""
+    work3 = "".join(f"""  {fn}_work(&a3, &r3, &i3, &w3);
+  if (a3 > a1) a1 = a3;
+  if (r3 > r1) r1 = r3;
+  if (i3 > i1) i1 = i3;
+  if (w3 > w1) w1 = w3;
+""" for _, fn in parts[2:])
+    if exit_early:  # the run has stopped and its plant is frozen: only the surrogate's terms are left
+        check = f"""
+    a[0] = za;{p_frz} r[0] = fz;
+    if ({frz_n}(a, r, iw, ws, 0)) return 1;
+    if (*fz != 0) break;"""
+        tail = f"""
+  for (++k; k < {cfg.n_samples}; ++k) {{
+    a[0] = za; a[1] = {name}_YD + k;{p_tail} r[0] = zb;
+    if ({tail_n}(a, r, iw, ws, 0)) return 1;
+    tmp = za; za = zb; zb = tmp;
+  }}"""
+    else:
+        check = tail = ""
     for k in range(nout):
         lines.append(f"static const casadi_int {name}_sp_out{k}[] = {{{_c_sparsity(finish.sparsity_out(k))}}};")
     out_sp = ", ".join(f"{name}_sp_out{k}" for k in range(nout))
@@ -747,28 +803,30 @@ CASADI_SYMBOL_EXPORT const char* {name}_name_out(casadi_int i) {{ return i >= 0 
 CASADI_SYMBOL_EXPORT const casadi_int* {name}_sparsity_in(casadi_int i) {{ return {sp_in}; }}
 CASADI_SYMBOL_EXPORT const casadi_int* {name}_sparsity_out(casadi_int i) {{ return i >= 0 && i < {nout} ? {name}_sp_outs[i] : 0; }}
 CASADI_SYMBOL_EXPORT int {name}_work(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw, casadi_int* sz_w) {{
-  casadi_int a1, r1, i1, w1, a2, r2, i2, w2;
+  casadi_int a1, r1, i1, w1, a2, r2, i2, w2, a3, r3, i3, w3;
+  (void)a3; (void)r3; (void)i3; (void)w3;
   {step_n}_work(&a1, &r1, &i1, &w1);
   {fin_n}_work(&a2, &r2, &i2, &w2);
 {work3}  if (sz_arg) *sz_arg = {nin} + (a1 > a2 ? a1 : a2);
   if (sz_res) *sz_res = {nout} + (r1 > r2 ? r1 : r2);
   if (sz_iw) *sz_iw = i1 > i2 ? i1 : i2;
-  if (sz_w) *sz_w = {2 * nz + 1} + (w1 > w2 ? w1 : w2);
+  if (sz_w) *sz_w = {2 * nz + 2} + (w1 > w2 ? w1 : w2);
   return 0;
 }}
 CASADI_SYMBOL_EXPORT int {name}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {{
   const casadi_real* g = arg[0];
 {p_decl}  const casadi_real** a = arg + {nin};
   casadi_real** r = res + {nout};
-  casadi_real *za = w, *zb = w + {nz}, *tk = w + {2 * nz}, *ws = w + {2 * nz + 1}, *tmp;
+  casadi_real *za = w, *zb = w + {nz}, *tk = w + {2 * nz}, *fz = w + {2 * nz + 1}, *ws = w + {2 * nz + 2}, *tmp;
   casadi_int k;
+  (void)fz;
 {init_c}
   for (k = 0; k < {cfg.n_samples}; ++k) {{
     *tk = (casadi_real)k * {cfg.Ts!r};
     a[0] = za; a[1] = tk; a[2] = {name}_YD + k; a[3] = g;{p_arg} r[0] = zb;
     if ({step_n}(a, r, iw, ws, 0)) return 1;
-    tmp = za; za = zb; zb = tmp;
-  }}
+    tmp = za; za = zb; zb = tmp;{check}
+  }}{tail}
   a[0] = za; a[1] = g;{p_fin}
   for (k = 0; k < {nout}; ++k) r[k] = res[k];
   return {fin_n}(a, r, iw, ws, 0);

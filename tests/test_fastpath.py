@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ehss_sym import fastpath
+from ehss_sym import adaptive, fastpath
 from ehss_sym.closedloop import closed_loop, sample_times
 from ehss_sym.fastpath import CONSTRAINT_NAMES, STATS, KernelSpec, kernel, vm_kernel
 from ehss_sym import simulate
@@ -463,3 +463,34 @@ def test_ks_rho_none_drops_the_aggregates_and_keeps_the_rest(controller, horizon
         b = f(g=g)
         for n in ("J", "c", "dJ", "dc"):
             assert rel(np.array(b[n]), np.array(a[n]), 1e-12) <= 1e-13, n
+
+
+@pytest.mark.skipif(not HAVE_CC, reason="needs a C compiler")
+@pytest.mark.parametrize("tol", [None, 1e-7])
+def test_metrics_early_exit_changes_no_bit(fresh, monkeypatch, tol):
+    """EARLY_EXIT: Table II's ADRC stops at 0.16 s; the compiled metrics kernels that stop stepping it
+    there (folded and param_input, fixed and adaptive substeps) give every output bit for bit as the
+    kernels that step all 500 samples, and so does a PD run that never stops. The truth is the same
+    kernel without the exit (the frozen plant keeps y exactly, so the surrogate's tail is the same sum)."""
+    sc = resolve_scenario("paper", 0.5)
+    runs = {"adrc": [1.0, 1e6, 2000.0, 300.0, 3e4, 1e6, 2500.0, 100.0], "pd": [47.6, 14.7]}
+    outs = {}
+    for ee in (True, False):
+        monkeypatch.setattr(fastpath, "EARLY_EXIT", ee)
+        fastpath.clear_kernel_cache()
+        for ctrl, g in runs.items():
+            cfg = loop_config(sc, ctrl, "sampled", "rk", 1 if tol else 2, 1e-8, 1e-10)
+            for pin in (False, True):
+                sp = KernelSpec(sc, cfg, "metrics", param_input=pin, substep_tol=tol)
+                src = fastpath.kernel_source(sp) if tol is None else adaptive.kernel_source(sp)
+                assert (f"{sp.structure().label}_tail(a, r" in src) == ee
+                res = kernel(sp)(**({"g": g, "p": parameter_vector(sc)} if pin else {"g": g}))
+                outs[(ee, ctrl, pin)] = [np.array(v, float) for v in res.values()]
+    fastpath.clear_kernel_cache()
+    for ctrl in runs:
+        for pin in (False, True):
+            for a, b in zip(outs[(True, ctrl, pin)], outs[(False, ctrl, pin)]):
+                assert np.array_equal(a, b, equal_nan=True)
+    n_valid = fastpath.METRIC_NAMES.index("n_valid")
+    assert outs[(True, "adrc", False)][0].ravel()[n_valid] < 200 < sc.n_samples
+    assert outs[(True, "pd", False)][0].ravel()[n_valid] == sc.n_samples
