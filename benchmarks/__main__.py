@@ -324,6 +324,7 @@ def forward_and_gradient(sc, substeps: int, repeat: int, scipy_repeat: int, out:
         out[f"step_instructions_forward_{ctrl}{suffix}"] = step_f.n_instructions()
         out[f"step_instructions_grad_{ctrl}{suffix}"] = step_g.n_instructions()
         out[f"mae_mm_fast_{ctrl}{suffix}"] = mae_fast
+        out[f"valid_samples_fast_{ctrl}{suffix}"] = int(stats[METRIC_NAMES.index("n_valid")])
         log(f"{ctrl} substeps={substeps}: forward {1e3 * t_fwd:.3f} ms, MAE+grad {1e3 * t_grad:.3f} ms "
             f"({t_grad / t_fwd:.2f}x), central FD {1e3 * t_fd:.2f} ms")
         if scipy_repeat:
@@ -513,8 +514,12 @@ def markdown(res: dict) -> str:
         "Worst MAE rel. diff to CVODES over the cases above: RK4 x1 "
         f"{fmt(f.get('mae_rel_diff_x1_max'), '.1e') if f.get('mae_rel_diff_x1_max') is not None else 'stop (a case stops at another sample)'}, "
         f"RK4 x4 {fmt(f.get('accuracy_worst_rel_diff', {}).get('rk4'), '.1e') if f.get('accuracy_worst_rel_diff', {}).get('rk4') is not None else 'stop'}. "
-        "'MAE rel. diff scipy vs fast' below is against the scipy loop (RK45 at rtol 1e-8), as before.", "",
+        "'MAE rel. diff scipy vs fast' below is against the scipy loop (RK45 at rtol 1e-8), as before. A timed "
+        "run that leaves the domain (fewer valid samples than the horizon's) is cheap after its stop "
+        "(`fastpath.EARLY_EXIT`): its times and speedups are not comparable.", "",
         "| figure | RK4 x1 | RK4 x4 | target |", "|---|---|---|---|",
+        row(f"valid samples of the timed run (of {res['configuration']['samples']}), PD", "valid_samples_fast_pd", "d"),
+        row(f"valid samples of the timed run (of {res['configuration']['samples']}), ADRC", "valid_samples_fast_adrc", "d"),
         row("fast forward run, PD [ms]", "forward_fast_ms_pd", ".3f"),
         row("fast forward run, ADRC [ms]", "forward_fast_ms_adrc", ".3f"),
         row("forward speedup PD (scipy / fast)", "forward_speedup_pd", ".0f"),

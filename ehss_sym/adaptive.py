@@ -335,7 +335,8 @@ def vm_kernel(spec) -> ca.Function:
 
 
 def kernel_source(spec) -> str:
-    """C source of the compiled adaptive kernel: the five Functions plus the loop driver."""
+    """C source of the compiled adaptive kernel: the five Functions (and for ``metrics`` the two of
+    ``fastpath.EARLY_EXIT``) plus the loop driver."""
     from .fastpath import early_exit, metrics_tail_functions, reference_samples
 
     parts = adaptive_functions(spec)
