@@ -380,7 +380,14 @@ class KernelSpec:
         Structure = horizon, fs, reference, plant kind, initial state, controller, mode, substeps."""
         if not self.param_input:
             return self
-        return replace(self, scenario=structural_scenario(self.scenario))
+        return _structure_of(self)
+
+
+@lru_cache(maxsize=1024)
+def _structure_of(spec: KernelSpec) -> KernelSpec:
+    """``spec.structure()``, built once per spec: the tuner's local phase asks for it at every member
+    evaluation (measured: 9.6 s of a 227 s robust ADRC run rebuilt the same scenarios; a hash is 1.5 us)."""
+    return replace(spec, scenario=structural_scenario(spec.scenario))
 
 
 def structural_scenario(sc: Scenario) -> Scenario:
