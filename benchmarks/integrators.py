@@ -38,6 +38,7 @@ import numpy as np
 from ehss_sym import simulate
 from ehss_sym.controllers import controller_step
 from ehss_sym.fastpath import KernelSpec, reference_samples
+from ehss_sym.gains import GAIN_NAMES
 from ehss_sym.plant import P_NAMES, parameter_vector, plant_ode, reference
 from ehss_sym.simulation import initial_loop_state, resolve_scenario
 
@@ -113,9 +114,10 @@ def _plant(kind: str):
             ca.Function("J", [x, i, t, p], [ca.jacobian(xdot, x), ca.jacobian(xdot, t)]))
 
 
-def closed_loop_run(sc, ctrl: str, gains, method: str, steps: int) -> np.ndarray:
-    """States (y, v, P1, P2) at t_1..t_N of the sampled loop (R9) with ``steps`` steps of ``method``
-    in every sample, as rows."""
+@lru_cache(maxsize=None)
+def _loop_run(sc, ctrl: str, method: str, steps: int) -> ca.Function:
+    """(X0, tk row, g columns) -> the loop states at t_1..t_N: one sample with ``steps`` steps of ``method``,
+    folded over the horizon (``mapaccum``); built once per loop, the gains an input."""
     cfg = cfg_of(sc, ctrl, 1)
     p = ca.DM(parameter_vector(sc))
     fp, jp = _plant(sc.plant)
@@ -126,18 +128,24 @@ def closed_loop_run(sc, ctrl: str, gains, method: str, steps: int) -> np.ndarray
     def jac(x, i, t):
         return jp(x, i, t, p)
 
-    X0 = np.asarray(initial_loop_state(sc, cfg), float)
-    Z, tk = ca.SX.sym("Z", len(X0)), ca.SX.sym("tk")
-    g = ca.SX.sym("g", len(gains))
+    nz = len(initial_loop_state(sc, cfg))
+    Z, tk = ca.SX.sym("Z", nz), ca.SX.sym("tk")
+    g = ca.SX.sym("g", len(GAIN_NAMES[ctrl]))
     yd, _ = reference(tk, p)
     c_next, i = controller_step(ctrl)(Z[4:], Z[0], yd, g, cfg.Ts)
     x, h = Z[:4], cfg.Ts / steps
     for j in range(steps):
         x = method_step(method, f, jac, x, i, tk + j * h, h)
-    F = ca.Function("sample", [Z, tk, g], [ca.vertcat(x, c_next)])
+    return ca.Function("sample", [Z, tk, g], [ca.vertcat(x, c_next)]).mapaccum(sc.n_samples)
+
+
+def closed_loop_run(sc, ctrl: str, gains, method: str, steps: int) -> np.ndarray:
+    """States (y, v, P1, P2) at t_1..t_N of the sampled loop (R9) with ``steps`` steps of ``method``
+    in every sample, as rows."""
+    cfg = cfg_of(sc, ctrl, 1)
+    X0 = np.asarray(initial_loop_state(sc, cfg), float)
     N = sc.n_samples
-    run = F.mapaccum(N)
-    out = run(X0, ca.DM(np.arange(N) * cfg.Ts).T, ca.repmat(ca.DM(gains), 1, N))
+    out = _loop_run(sc, ctrl, method, steps)(X0, ca.DM(np.arange(N) * cfg.Ts).T, ca.repmat(ca.DM(gains), 1, N))
     return np.array(out, float)[:4].T
 
 
@@ -178,11 +186,11 @@ def error_norm(d: np.ndarray, s: float, span: float, Ts: float) -> np.ndarray:
 
 
 def embedded_step(f, x, i, t, h):
-    """One RK4 step and its embedded 3rd-order companion: (x_1, x^_1, k5 = f(t + h, x_1))."""
+    """One RK4 step and its embedded 3rd-order companion (x_1, x^_1); k5 = f(t + h, x_1) is the extra stage."""
     ks = _stages(f, x, i, t, h, RK4)
     x1 = x + h * sum(bj * k for bj, k in zip(RK4[1], ks))
     ks.append(f(x1, i, t + h))
-    return x1, x + h * sum(bj * k for bj, k in zip(EMBEDDED_B, ks) if bj), ks[-1]
+    return x1, x + h * sum(bj * k for bj, k in zip(EMBEDDED_B, ks) if bj)
 
 
 @lru_cache(maxsize=None)
@@ -208,8 +216,8 @@ def _local_steps(kind: str, Ts: float):
             xs = explicit_step(f, xs, i, t + j * h, h, RK4)
         return xs
 
-    _, x3, _ = embedded_step(f, x, i, t, Ts)
-    outs = [x3] + [rk4(2 ** k) for k in range(LEVELS + 1)] + [rk4(FINE)]
+    x1, x3 = embedded_step(f, x, i, t, Ts)  # x1: the one-step RK4 of level 0
+    outs = [x3, x1] + [rk4(2 ** k) for k in range(1, LEVELS + 1)] + [rk4(FINE)]
     return ca.Function("local", [x, i, t, p], outs)
 
 

@@ -530,6 +530,14 @@ def initial_kernel_state(spec: KernelSpec, p) -> list:
     return _initial_plant_state(spec, p) + initial_controller_state(cfg.controller, cfg.mode, float(sc.y0), yd0)
 
 
+def _all_finite(values):
+    """1 if every one of ``values`` (SX) is finite, else 0 (an SX expression)."""
+    finite = ca.SX(1)
+    for v in values:
+        finite = ca.logic_and(finite, ca.fabs(v) < np.inf)
+    return finite
+
+
 def metrics_acc_step(spec: KernelSpec, nx: int) -> ca.Function:
     """``metrics_acc(acc, Xn, i, yd_next, p) -> acc_next`` of the ``metrics`` kernel (``METRIC_NAMES``).
 
@@ -539,9 +547,7 @@ def metrics_acc_step(spec: KernelSpec, nx: int) -> ca.Function:
     ydn, p = ca.SX.sym("yd_next"), ca.SX.sym("p", len(P_NAMES))
     Jsum, abs_sum, n_valid, alive, reason, ext, iabs = acc[0], acc[1], acc[2], acc[3], acc[4], acc[5:11], acc[11]
     e = ydn - Xn[0]
-    finite = ca.SX(1)
-    for k in range(nx):
-        finite = ca.logic_and(finite, ca.fabs(Xn[k]) < np.inf)
+    finite = _all_finite(Xn[k] for k in range(nx))
     s = _limits(spec, p)[0]
     stroke = s if getattr(spec.scenario, "has_chambers", True) else np.inf  # the reduced plant has none
     good = ca.logic_and(alive > 0, ca.logic_and(finite, ca.fabs(Xn[0]) < stroke))
@@ -575,9 +581,7 @@ def metrics_tail_functions(spec: KernelSpec, offset: int) -> tuple[ca.Function, 
     q = unpack(p)
     Z, ydn = ca.SX.sym("Z", offset + METRICS_ACC), ca.SX.sym("yd_next")
     V1, V2 = chamber_volumes(Z[0], q["V0"], q["A1"])
-    finite = ca.SX(1)
-    for k in range(4):
-        finite = ca.logic_and(finite, ca.fabs(Z[k]) < np.inf)
+    finite = _all_finite(Z[k] for k in range(4))
     frozen = ca.logic_and(ca.logic_not(Z[offset + 3] > 0),
                           ca.logic_and(finite, ca.logic_not(ca.logic_and(V1 > 0, V2 > 0))))
     tail = ca.vertcat(Z[:offset], metrics_acc_step(spec, nx)(Z[offset:], Z[:nx], 0, ydn, p))
