@@ -10,7 +10,8 @@
     (``benchmarks.scipy_loop``, its own MAE difference to CVODES reported), as a ratio;
 (b) MAE plus exact gradient (PD 2 gains, ADRC 7 gains) over the forward run, and over central
     finite differences on the fast path (2 x n_gains forward runs);
-(c) batch throughput (runs per second) for 64 and 1024 gain sets, all cores, and through a Dask
+(c) batch throughput (runs per second) for 64 and 1024 gain sets, all cores (SIMD lanes of
+    ``ehss_sym.lanes``; the accurate batch also without them, as a ratio), and through a Dask
     ``LocalCluster`` of as many worker processes against the local pool for 10^4 runs;
 (d) compile time, cold (empty cache) and cached (a new process would only load the .so);
 (e) wall time of the default ``python -m tuning.optimize``, cold cache and warm.
@@ -257,7 +258,24 @@ def batch_accurate(sc, setting, out: dict, log) -> None:
     G = batch_gains(1024)
     t = median_time(lambda: evaluate_batch(spec, G.T, default_threads()), 3)
     out["batch_runs_per_s_accurate_1024"] = 1024 / t
-    log(f"batch 1024 accurate ({setting_name(n, tol)}): {1024 / t:.0f} runs/s")
+    t_scalar = _without_lanes(lambda: median_time(lambda: evaluate_batch(spec, G.T, default_threads()), 3))
+    out["batch_runs_per_s_accurate_1024_scalar"] = 1024 / t_scalar
+    out["batch_lanes_over_scalar_accurate"] = t_scalar / t
+    log(f"batch 1024 accurate ({setting_name(n, tol)}): {1024 / t:.0f} runs/s with lanes, "
+        f"{1024 / t_scalar:.0f} without ({t_scalar / t:.2f}x)")
+
+
+def _without_lanes(fn):
+    """fn() with the batch path's SIMD lanes off (``ehss_sym.lanes``; the same numbers, the scalar kernel)."""
+    from ehss_sym import batch, lanes
+
+    lanes.ENABLED = False
+    batch.batch_function.cache_clear()
+    try:
+        return fn()
+    finally:
+        lanes.ENABLED = True
+        batch.batch_function.cache_clear()
 
 
 def dask_throughput(sc, setting, out: dict, log, runs: int = 10000) -> None:
@@ -498,6 +516,9 @@ def markdown(res: dict) -> str:
         "| | |",
         f"| batch of 1024 PD sets, runs/s | {fmt(f.get('batch_runs_per_s_accurate_1024'), '.0f')} | >= 3000 | "
         f"{met('batch_runs_per_s_accurate_1024', 3000)} |",
+        f"| ... the same batch without SIMD lanes (`ehss_sym.lanes`), runs/s; lanes / scalar | "
+        f"{fmt(f.get('batch_runs_per_s_accurate_1024_scalar'), '.0f')}; "
+        f"{fmt(f.get('batch_lanes_over_scalar_accurate'), '.2f')} | | |",
         f"| Dask LocalCluster ({f.get('dask_workers', 'n/a')} workers), {f.get('dask_batch_runs', 'n/a')} runs, runs/s "
         f"| {fmt(f.get('dask_local_runs_per_s'), '.0f')} | | |",
         f"| Dask / local pool on the same batch (`dask_over_pool`) | {fmt(f.get('dask_over_pool'), '.2f')} | >= 0.7 | "

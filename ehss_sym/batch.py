@@ -3,8 +3,9 @@
 ``batch_metrics(scenario, controller, gains, plants=...)`` evaluates the fast-path ``metrics``
 kernel (``ehss_sym.fastpath``) over the columns of a gain matrix (and, with ``plants``, of a
 parameter matrix: the ``param_input`` kernel) with ``Function.map``, in chunks of a fixed size
-mapped by the executor (``ehss_sym.executor``: local forked processes or Dask; ``evaluate_batch``). Each run gives what ``simulate`` gives
-for MAE and status (R8): ``invalid`` (|y| reached the stroke V0/A1: the MAE covers the samples
+mapped by the executor (``ehss_sym.executor``: local forked processes or Dask; ``evaluate_batch``).
+A fixed-step kernel runs 4 columns per call in SIMD lanes (``ehss_sym.lanes``; the same numbers,
+bit for bit). Each run gives what ``simulate`` gives for MAE and status (R8): ``invalid`` (|y| reached the stroke V0/A1: the MAE covers the samples
 before) or ``diverged`` (a non-finite state) stop the sums; ``left_domain`` when a pressure
 left [Pr, Ps] over the valid samples; else ``ok``. No NaN is returned as a number (None).
 Only the fixed-step ``rk`` integrator is batched (CVODES cannot be expanded into the kernel).
@@ -18,6 +19,7 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
+from . import lanes
 from .closedloop import LoopConfig
 from .errors import InputError
 from .executor import default_workers, get_executor
@@ -79,8 +81,23 @@ CHUNK_RUNS = 64
 @lru_cache(maxsize=64)
 def batch_function(spec: KernelSpec, n: int, compiled: bool = True) -> ca.Function:
     """The kernel of ``spec`` mapped serially over n columns (parallelism: ``evaluate_batch``)."""
+    if compiled and n >= lanes.LANES:
+        lk = lanes.lane_kernel(spec)
+        if lk is not None:
+            return _lane_batch(lk, spec, n)
     f = kernel(spec, compiled)
     return f if n == 1 else f.map(n, "serial")
+
+
+def _lane_batch(lk: ca.Function, spec: KernelSpec, n: int) -> ca.Function:
+    """The lane kernel (``ehss_sym.lanes``) over n columns: blocks of LANES runs, the last block padded
+    with copies of the last run (their results are dropped). Same numbers as the scalar kernel."""
+    L = lanes.LANES
+    blocks = -(-n // L)
+    ins = [ca.MX.sym(nm, lk.size1_in(k), n) for k, nm in enumerate(lk.name_in())]
+    padded = [ca.horzcat(x, ca.repmat(x[:, n - 1], 1, blocks * L - n)) if blocks * L > n else x for x in ins]
+    outs = lk.map(blocks, "serial").call(padded)
+    return ca.Function(f"{lk.name()}_x{n}", ins, [o[:, :n] for o in outs], lk.name_in(), lk.name_out())
 
 
 def _eval_chunk(task) -> np.ndarray:
@@ -115,6 +132,8 @@ def evaluate_batch(spec: KernelSpec, G: np.ndarray, workers: int | None = None, 
         P = np.asarray(P, float)
     ex = executor if executor is not None else get_executor(workers)
     kernel(spec, compiled)  # compile (or load) once here: local workers find it on disk
+    if compiled and n >= lanes.LANES:
+        lanes.lane_kernel(spec)  # likewise the lane kernel (None: the scalar one serves)
     bounds = list(range(0, n, max(1, int(chunk)))) + [n]
     tasks = [(spec, G[:, a:b], None if P is None else P[:, a:b], compiled) for a, b in zip(bounds[:-1], bounds[1:])]
     return np.hstack(ex.map(_eval_chunk, tasks))

@@ -1,0 +1,506 @@
+"""SIMD lanes: the fixed-step ``metrics`` kernel over ``LANES`` runs at once (the batch path).
+
+Why: a batch runs the same straight-line code for every gain set, and one RK4 right-hand side is
+about a hundred scalar operations with no branches (CasADi writes ``if_else`` as a select). Four
+runs side by side in the 4 x 64-bit lanes of an AVX2 register do four of them per instruction.
+
+How: CasADi's C for each SX Function of the kernel (``fold_step``, ``fold_finish``, ``fold_init``
+and the two Functions of ``fastpath.EARLY_EXIT``) is rewritten statement by statement into GCC
+vector code (``vector_size``, also understood by clang): ``aN=(aI*aJ)`` becomes the same
+expression on vectors, a comparison becomes a lane mask turned into 1.0/0.0, ``c?x:y`` a bitwise
+select, ``fabs`` a sign-bit clear, ``fmax`` a select (the C library's ``fmax`` on a tie or a NaN),
+``sqrt`` a vector square root; ``sin``, ``exp``, ``log`` ... call the
+scalar libm once per lane. Values that do not depend on the lane (the sample time, the reference,
+the constants and what is computed from them alone) stay scalar, so ``sin(2 pi f t_k)`` is called
+once per sample and not once per lane. Every lane performs the IEEE operations of the scalar
+kernel in the same order (``-ffp-contract=off``: no fused multiply-add), so a lane's result is the
+scalar kernel's, bit for bit (tested on runs that finish, stop and diverge).
+
+The early exit of the scalar kernel (``fastpath.EARLY_EXIT``) needs every lane of a block frozen:
+until then a stopped lane keeps stepping its frozen plant, which gives the same numbers (the
+metrics kernel's test of the exit shows it).
+
+A statement the rewriter does not know raises ``LaneError``; ``lane_kernel`` then returns None and
+the batch path uses the scalar kernel (said once).
+"""
+from __future__ import annotations
+
+import os
+import re
+import sys
+from functools import lru_cache
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+LANES = 4
+"""Runs per vector: 4 doubles fill an AVX2 register. Measured (PD, RK4 x8, metrics, one core):
+2 lanes without AVX2 1.45x the scalar kernel, 4 lanes with AVX2 2.2x, 8 lanes with AVX-512 2.1x,
+8 lanes with AVX2 0.6x (register spills)."""
+
+
+class LaneError(ValueError):
+    """CasADi's C has a statement the lane rewriter does not translate."""
+
+
+_V = r"a\d+"
+_NUM = r"-?(?:\d+\.?\d*(?:e[-+]?\d+)?|casadi_inf)"
+_FUN1 = {"sqrt": "v_sqrt", "sin": "v_sin", "cos": "v_cos", "exp": "v_exp", "log": "v_log", "tanh": "v_tanh",
+         "casadi_fabs": "v_fabs", "casadi_sq": "v_sq"}
+_FUN2 = {"casadi_fmax": "v_fmax", "casadi_fmin": "v_fmin"}
+_SCALAR_FUN = {"casadi_fabs": "fabs", "casadi_sq": "v_sq1", "casadi_fmax": "lib_fmax", "casadi_fmin": "lib_fmin"}
+
+PRELUDE = r"""
+#include <math.h>
+#include <string.h>
+typedef double vd __attribute__((vector_size(8 * LANES)));
+typedef long long vl __attribute__((vector_size(8 * LANES)));
+static inline vd LD(const double* p) { vd v; memcpy(&v, p, sizeof v); return v; }
+static inline void ST(double* p, vd v) { memcpy(p, &v, sizeof v); }
+static inline vd BC(double c) { vd v; int l; for (l = 0; l < LANES; ++l) v[l] = c; return v; }
+#define ONEBITS ((vl){} + 0x3FF0000000000000LL)
+#define VB(m) ((vd)((m) & ONEBITS))
+static inline vd VSEL(vd c, vd x, vd y) { vl m = (c != 0); return (vd)(((vl)x & m) | ((vl)y & ~m)); }
+static inline vd v_fabs(vd a) { return (vd)((vl)a & ((vl){} + 0x7FFFFFFFFFFFFFFFLL)); }
+static inline vd v_sq(vd a) { return a * a; }
+static inline double v_sq1(double a) { return a * a; }
+static double (*volatile lib_fmax)(double, double) = fmax; /* the library's, never GCC's inline one */
+static double (*volatile lib_fmin)(double, double) = fmin;
+static inline int all_lanes(vl m) { int l; for (l = 0; l < LANES; ++l) if (!m[l]) return 0; return 1; }
+static inline vd v_fmax(vd a, vd b) {
+  vd r; int l; vl gt = (a > b);
+  if (all_lanes(gt | (a < b))) return (vd)(((vl)a & gt) | ((vl)b & ~gt));
+  for (l = 0; l < LANES; ++l) r[l] = lib_fmax(a[l], b[l]);
+  return r; }
+static inline vd v_fmin(vd a, vd b) {
+  vd r; int l; vl lt = (a < b);
+  if (all_lanes(lt | (a > b))) return (vd)(((vl)a & lt) | ((vl)b & ~lt));
+  for (l = 0; l < LANES; ++l) r[l] = lib_fmin(a[l], b[l]);
+  return r; }
+static inline vd v_sqrt(vd a) { vd r; int l; for (l = 0; l < LANES; ++l) r[l] = sqrt(a[l]); return r; }
+static inline int same_lanes(vd a) { int l; for (l = 1; l < LANES; ++l) if (!(a[l] == a[0])) return 0; return 1; }
+#define LANE1(NAME, F) static inline vd NAME(vd a) { vd r; int l; \
+  if (same_lanes(a)) return BC(F(a[0])); \
+  for (l = 0; l < LANES; ++l) r[l] = F(a[l]); return r; }
+LANE1(v_sin, sin)
+LANE1(v_cos, cos)
+LANE1(v_exp, exp)
+LANE1(v_log, log)
+LANE1(v_tanh, tanh)
+"""
+"""Vector helpers. ``v_fmax``/``v_fmin`` select when every lane's pair is ordered and distinct (then
+any C library's ``fmax`` must give the larger); on a tie or a NaN they call the library's ``fmax``
+per lane through a pointer, because the answer differs there: glibc 2.36's x86-64 ``fmax`` gives
+fmax(-0, +0) = +0, GCC's inline expansion of the builtin -0 (both are allowed)."""
+
+
+def _function_body(f: ca.Function) -> list[str]:
+    """The statements of CasADi's C for the SX Function ``f`` (its ``casadi_f0`` body)."""
+    cg = ca.CodeGenerator("lane_" + f.name(), {"with_header": False})
+    cg.add(f)
+    src = cg.dump()
+    m = re.search(r"static int casadi_f0\(const casadi_real\*\* arg, casadi_real\*\* res, casadi_int\* iw, "
+                  r"casadi_real\* w, int mem\) \{\n(.*?)\n\}\n", src, re.S)
+    if m is None:
+        raise LaneError(f"no casadi_f0 body in CasADi's C for {f.name()}")
+    if re.search(r"\bcasadi_f[1-9]\b", src):
+        raise LaneError(f"{f.name()} calls other generated functions")
+    return [s.strip() for s in m[1].splitlines() if s.strip()]
+
+
+def translate(statements: list[str], uniform_args: tuple[int, ...] = ()) -> list[str]:
+    """Lane C of CasADi's SX statements (module docstring). Inputs ``arg[i]`` hold nnz x LANES values,
+    element j of lane l at ``arg[i][j * LANES + l]``, except the ``uniform_args``, which hold one
+    value per element; outputs likewise. A temporary aN lives as the vector ``aN`` or, while its
+    value does not depend on the lane, as the scalar ``sN``."""
+    out: list[str] = []
+    uniform: set[str] = set()
+
+    def ref(v: str, vector: bool) -> str:  # operand v in a vector or scalar expression
+        if v in uniform:
+            s = "s" + v[1:]
+            return f"BC({s})" if vector else s
+        if not vector:
+            raise AssertionError(v)
+        return v
+
+    def assign(dst: str, operands: list[str], vec_expr, sca_expr) -> None:
+        vs = [o for o in operands if re.fullmatch(_V, o)]
+        if all(o in uniform for o in vs):
+            out.append(f"  s{dst[1:]}={sca_expr([ref(o, False) if o in vs else o for o in operands])};")
+            uniform.add(dst)
+        else:
+            out.append(f"  {dst}={vec_expr([ref(o, True) if o in vs else o for o in operands])};")
+            uniform.discard(dst)
+
+    for s in statements:
+        if s.startswith("casadi_real "):
+            names = s[len("casadi_real "):].rstrip(";")
+            out.append(f"  vd {names};")
+            out.append("  double " + ", ".join("s" + n.strip()[1:] for n in names.split(",")) + ";")
+            continue
+        if s == "return 0;":
+            continue
+        m = re.fullmatch(rf"({_V})=arg\[(\d+)\]\? arg\[\2\]\[(\d+)\] : 0;", s)
+        if m:
+            i, j = int(m[2]), int(m[3])
+            if i in uniform_args:
+                out.append(f"  s{m[1][1:]}=arg[{i}][{j}];")
+                uniform.add(m[1])
+            else:
+                out.append(f"  {m[1]}=LD(arg[{i}]+{j}*LANES);")
+                uniform.discard(m[1])
+            continue
+        m = re.fullmatch(rf"if \(res\[(\d+)\]!=0\) res\[\1\]\[(\d+)\]=({_V});", s)
+        if m:
+            out.append(f"  if (res[{m[1]}]) ST(res[{m[1]}]+{m[2]}*LANES,{ref(m[3], True)});")
+            continue
+        m = re.fullmatch(rf"({_V})=({_NUM});", s)
+        if m:
+            out.append(f"  s{m[1][1:]}={'INFINITY' if m[2] == 'casadi_inf' else m[2]};")
+            uniform.add(m[1])
+            continue
+        m = re.fullmatch(rf"({_V})=\(({_V}|{_NUM})([-+*/])({_V})\);", s)
+        if m:
+            op = m[3]
+            assign(m[1], [m[2], m[4]], lambda o: f"({o[0]}{op}{o[1]})", lambda o: f"({o[0]}{op}{o[1]})")
+            continue
+        m = re.fullmatch(rf"({_V})=\(({_V})(<|<=|==|!=)({_V})\);", s)
+        if m:
+            op = m[3]
+            assign(m[1], [m[2], m[4]], lambda o: f"VB({o[0]}{op}{o[1]})", lambda o: f"({o[0]}{op}{o[1]})")
+            continue
+        m = re.fullmatch(rf"({_V})=\(({_V})(&&|\|\|)({_V})\);", s)
+        if m:
+            op = m[3]
+            vop = "&" if op == "&&" else "|"
+            assign(m[1], [m[2], m[4]], lambda o: f"VB(({o[0]}!=0){vop}({o[1]}!=0))", lambda o: f"({o[0]}{op}{o[1]})")
+            continue
+        m = re.fullmatch(rf"({_V})=\(([!-])({_V})\);", s)
+        if m:
+            op = m[2]
+            assign(m[1], [m[3]], (lambda o: f"VB({o[0]}==0)") if op == "!" else (lambda o: f"(-{o[0]})"),
+                   lambda o: f"({op}{o[0]})")
+            continue
+        m = re.fullmatch(rf"({_V})=\(({_V})\?({_V}):(0|{_V})\);", s)
+        if m:
+            ops = [m[2], m[3]] + ([] if m[4] == "0" else [m[4]])
+            assign(m[1], ops, lambda o: f"VSEL({o[0]},{o[1]},{o[2] if len(o) > 2 else 'BC(0.)'})",
+                   lambda o: f"({o[0]}?{o[1]}:{o[2] if len(o) > 2 else '0'})")
+            continue
+        m = re.fullmatch(rf"({_V})=([a-z_]+)\(({_V})\);", s)
+        if m and m[2] in _FUN1:
+            fn = m[2]
+            assign(m[1], [m[3]], lambda o: f"{_FUN1[fn]}({o[0]})", lambda o: f"{_SCALAR_FUN.get(fn, fn)}({o[0]})")
+            continue
+        m = re.fullmatch(rf"({_V})=([a-z_]+)\(({_V}),({_V})\);", s)
+        if m and m[2] in _FUN2:
+            fn = m[2]
+            assign(m[1], [m[3], m[4]], lambda o: f"{_FUN2[fn]}({o[0]},{o[1]})",
+                   lambda o: f"{_SCALAR_FUN[fn]}({o[0]},{o[1]})")
+            continue
+        raise LaneError(f"cannot rewrite CasADi's statement {s!r} for lanes")
+    return out
+
+
+def lane_function(f: ca.Function, cname: str, uniform_args: tuple[int, ...] = ()) -> str:
+    """``static void cname(const double* const* arg, double* const* res)``: ``f`` over LANES runs."""
+    body = translate(_function_body(f), uniform_args)
+    return "\n".join([f"static void {cname}(const double* const* arg, double* const* res) {{", *body, "}"])
+
+
+def has_avx2() -> bool:
+    """Whether this x86-64 Linux CPU has AVX2 (then the lane code is compiled for it)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text(encoding="ascii", errors="replace")
+    except OSError:
+        return False
+    return sys.platform.startswith("linux") and re.search(r"^flags\s*:.*\bavx2\b", text, re.M) is not None
+
+
+def applies(spec) -> bool:
+    """Lanes serve the ``metrics`` kernels (the batch path), fixed-step or adaptive."""
+    return spec.kind == "metrics"
+
+
+def _header(avx2: bool | None) -> list[str]:
+    use = has_avx2() if avx2 is None else avx2
+    head = ["#include <math.h>", f"#define LANES {LANES}"]
+    if use:
+        head.append('#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__)\n'
+                    '#pragma GCC target("avx2")\n#endif')
+    head += [PRELUDE, '#if defined(_WIN32)\n#define EXPORT __declspec(dllexport)\n#else\n'
+                      '#define EXPORT __attribute__((visibility("default")))\n#endif']
+    return head
+
+
+def _external(name: str, ins: list[tuple[str, int]], outs: list[tuple[str, int]], wsize: int, body: str) -> str:
+    """CasADi's external-Function interface for ``name``: dense inputs and outputs of n x LANES (column l
+    = run l) around ``body``, which sees them transposed: ``X[k]`` (element j of lane l at
+    ``X[k][j * LANES + l]``) for input k, ``Y[k]`` for output k, then ``w`` (wsize doubles) and
+    ``a``/``r`` (5 argument and 2 result pointers) for its own calls."""
+    def sparsity(n: int) -> str:
+        cols = ", ".join(str(n * c) for c in range(LANES + 1))
+        rows = ", ".join(str(r) for _ in range(LANES) for r in range(n))
+        return f"{{{n}, {LANES}, {cols}, {rows}}}"
+
+    nin, nout = len(ins), len(outs)
+    tot_in, tot_out = sum(n for _, n in ins), sum(n for _, n in outs)
+    lines = [f"static const long long {name}_sp_i{k}[] = {sparsity(n)};" for k, (_, n) in enumerate(ins)]
+    lines += [f"static const long long {name}_sp_o{k}[] = {sparsity(n)};" for k, (_, n) in enumerate(outs)]
+    load = "\n".join(f"  X[{k}] = w + {sum(n for _, n in ins[:k])} * LANES; for (j = 0; j < {n}; ++j) for (l = 0; l < LANES; ++l) "
+                     f"X[{k}][j * LANES + l] = arg[{k}] ? arg[{k}][l * {n} + j] : 0;" for k, (_, n) in enumerate(ins))
+    point = "\n".join(f"  Y[{k}] = w + {tot_in + sum(n for _, n in outs[:k])} * LANES;" for k in range(nout))
+    store = "\n".join(f"  if (res[{k}]) for (j = 0; j < {n}; ++j) for (l = 0; l < LANES; ++l) "
+                      f"res[{k}][l * {n} + j] = Y[{k}][j * LANES + l];" for k, (_, n) in enumerate(outs))
+    lines.append(f"""
+static const char* {name}_ni[{nin}] = {{{", ".join(f'"{n}"' for n, _ in ins)}}};
+static const char* {name}_no[{nout}] = {{{", ".join(f'"{n}"' for n, _ in outs)}}};
+static const long long* {name}_spi[{nin}] = {{{", ".join(f"{name}_sp_i{k}" for k in range(nin))}}};
+static const long long* {name}_spo[{nout}] = {{{", ".join(f"{name}_sp_o{k}" for k in range(nout))}}};
+EXPORT long long {name}_n_in(void) {{ return {nin}; }}
+EXPORT long long {name}_n_out(void) {{ return {nout}; }}
+EXPORT const char* {name}_name_in(long long i) {{ return i >= 0 && i < {nin} ? {name}_ni[i] : 0; }}
+EXPORT const char* {name}_name_out(long long i) {{ return i >= 0 && i < {nout} ? {name}_no[i] : 0; }}
+EXPORT const long long* {name}_sparsity_in(long long i) {{ return i >= 0 && i < {nin} ? {name}_spi[i] : 0; }}
+EXPORT const long long* {name}_sparsity_out(long long i) {{ return i >= 0 && i < {nout} ? {name}_spo[i] : 0; }}
+EXPORT int {name}_work(long long* sz_arg, long long* sz_res, long long* sz_iw, long long* sz_w) {{
+  if (sz_arg) *sz_arg = {nin} + 5;
+  if (sz_res) *sz_res = {nout} + 2;
+  if (sz_iw) *sz_iw = 0;
+  if (sz_w) *sz_w = {tot_in + tot_out} * LANES + {wsize};
+  return 0;
+}}
+EXPORT int {name}(const double** arg, double** res, long long* iw, double* w0, int mem) {{
+  const double** a = arg + {nin};
+  double** r = res + {nout};
+  double *X[{nin}], *Y[{nout}], *w = w0;
+  int j, l;
+  (void)iw; (void)mem; (void)a; (void)r;
+{load}
+{point}
+  w = w0 + {tot_in + tot_out} * LANES;
+  {{
+{body}
+  }}
+{store}
+  return 0;
+}}""")
+    return "\n".join(lines)
+
+
+def function_source(f: ca.Function, name: str, avx2: bool | None = None) -> str:
+    """C source of the SX Function ``f`` (dense inputs and outputs) over LANES runs, as a CasADi external
+    ``name``: input k of n_k x LANES, column l = run l (for checking the rewriter against CasADi's C)."""
+    ins = [(f.name_in(k), f.nnz_in(k)) for k in range(f.n_in())]
+    outs = [(f.name_out(k), f.nnz_out(k)) for k in range(f.n_out())]
+    calls = "\n".join([f"    a[{k}] = X[{k}];" for k in range(len(ins))] + [f"    r[{k}] = Y[{k}];" for k in range(len(outs))])
+    body = calls + "\n    l_f(a, r);"
+    if len(ins) > 5 or len(outs) > 2:
+        raise LaneError("function_source takes at most 5 inputs and 2 outputs")
+    return "\n".join([f"/* {name}: {f.name()} over {LANES} lanes (ehss_sym.lanes) */", *_header(avx2),
+                      lane_function(f, "l_f"), _external(name, ins, outs, 0, body)])
+
+
+def _early_exit_c(name: str, ps: str, n_samples: int, per_sample: str = "") -> tuple[str, str]:
+    """(check after a sample, tail loop) of ``fastpath.EARLY_EXIT`` in a lane driver: once every lane
+    is frozen, the remaining samples only update the accumulators (``l_frozen``, ``l_tail``)."""
+    check = f"""
+      a[0] = za; a[1] = {ps}; r[0] = fz; l_frozen(a, r);
+      for (l = 0; l < LANES && fz[l] != 0; ++l) {{}}
+      if (l == LANES) break;"""
+    tail = f"""
+    for (++k; k < {n_samples}; ++k) {{
+      a[0] = za; a[1] = {name}_YD + k; a[2] = {ps}; r[0] = zb; l_tail(a, r);
+      tmp = za; za = zb; zb = tmp;{per_sample}
+    }}"""
+    return check, tail
+
+
+def kernel_source(spec, avx2: bool | None = None) -> str:
+    """C source of the lane kernel of ``spec`` (a fixed-step ``metrics`` kernel): a CasADi external
+    Function ``g (ng x LANES) [, p (np x LANES)] -> stats (n_metrics x LANES)``, column l = run l,
+    computing for each column what ``fastpath.kernel(spec)`` computes (its loop driver, lane-wise)."""
+    from . import fastpath as fp
+
+    if not applies(spec):
+        raise LaneError("lanes serve the metrics kernels only")
+    spec = spec.structure()
+    if spec.substep_tol is not None:
+        return adaptive_kernel_source(spec, avx2)
+    step, finish, Z0 = fp.kernel_functions(spec)
+    cfg = spec.cfg
+    name = spec.label + f"_l{LANES}"
+    nz, ng, nst = step.size1_in(0), step.size1_in(3), finish.size1_out(0)
+    parts = [lane_function(step, "l_step", (1, 2)), lane_function(finish, "l_finish")]
+    ins = [("g", ng)]
+    if spec.param_input:
+        parts.append(lane_function(Z0, "l_init"))
+        ins.append(("p", step.size1_in(4)))
+    exit_early = fp.early_exit(spec)
+    if exit_early:
+        frozen, tail = fp.metrics_tail_functions(spec, len(cfg.state_names))
+        parts += [lane_function(frozen, "l_frozen"), lane_function(tail, "l_tail", (1,))]
+    yd = fp.reference_samples(spec)
+    ps = "X[1]" if spec.param_input else "0"
+    init = (f"    a[0] = {ps}; r[0] = za; l_init(a, r);" if spec.param_input else
+            f"    for (j = 0; j < {nz}; ++j) for (l = 0; l < LANES; ++l) za[j * LANES + l] = {name}_Z0[j];")
+    check, tail_c = _early_exit_c(name, ps, cfg.n_samples) if exit_early else ("", "")
+    body = f"""    double *za = w, *zb = w + {nz} * LANES, *fz = w + {2 * nz} * LANES, *tk = fz + LANES, *tmp;
+    int k;
+    (void)fz; (void)tmp;
+{init}
+    for (k = 0; k < {cfg.n_samples}; ++k) {{
+      *tk = (double)k * {cfg.Ts!r};
+      a[0] = za; a[1] = tk; a[2] = {name}_YD + k; a[3] = X[0]; a[4] = {ps}; r[0] = zb; l_step(a, r);
+      tmp = za; za = zb; zb = tmp;{check}
+    }}{tail_c}
+    a[0] = za; a[1] = X[0]; a[2] = {ps}; r[0] = Y[0]; l_finish(a, r);"""
+    consts = [f"static const double {name}_YD[{len(yd)}] = {{{', '.join(repr(float(v)) for v in yd)}}};"]
+    if not spec.param_input:
+        consts.append(f"static const double {name}_Z0[{nz}] = {{{', '.join(fp._c_double(v) for v in Z0)}}};")
+    return "\n".join([f"/* lane kernel {name}: {spec.label} over {LANES} runs per call (ehss_sym.lanes) */",
+                      *_header(avx2), *parts, *consts,
+                      _external(name, ins, [("stats", nst)], (2 * nz + 1) * LANES + 1, body)])
+
+
+def adaptive_kernel_source(spec, avx2: bool | None = None) -> str:
+    """C source of the lane kernel of an adaptive ``metrics`` kernel (``ehss_sym.adaptive``): the same
+    interface as ``kernel_source`` plus the output ``substeps`` (1 x LANES). Each lane keeps its own
+    substep count and level; a pass over the lanes steps to the largest count of the lanes it serves
+    and holds each lane's state once its own count is reached, so a lane's steps, times and step
+    sizes are its scalar kernel's, operation for operation."""
+    from . import adaptive
+    from . import fastpath as fp
+
+    spec = spec.structure()
+    parts = adaptive.adaptive_functions(spec)
+    fns, nz, nx = parts["fns"], parts["nz"], parts["nx"]
+    cfg = spec.cfg
+    name = spec.label + f"_l{LANES}"
+    ng, nst = fns["ctrl"].size1_in(2), fns["finish"].size1_out(0)
+    code = [lane_function(fns["ctrl"], "l_ctrl", (1,)), lane_function(fns["trial"], "l_trial"),
+            lane_function(fns["acc"], "l_acc", (1,)), lane_function(fns["finish"], "l_finish")]
+    ins = [("g", ng)]
+    ps = "0"
+    if spec.param_input:
+        code.append(lane_function(fns["init"], "l_init"))
+        ins.append(("p", fns["ctrl"].size1_in(3)))
+        ps = "X[1]"
+        init = f"    a[0] = {ps}; r[0] = za; r[1] = sc; l_init(a, r);"
+        consts = []
+    else:
+        Z0, scales = (np.asarray(v, float).ravel() for v in fns["init"].call([]))
+        consts = [f"static const double {name}_Z0[{nz}] = {{{', '.join(fp._c_double(v) for v in Z0)}}};",
+                  f"static const double {name}_SC[2] = {{{', '.join(fp._c_double(v) for v in scales)}}};"]
+        init = (f"    for (j = 0; j < {nz}; ++j) for (l = 0; l < LANES; ++l) za[j * LANES + l] = {name}_Z0[j];\n"
+                f"    for (j = 0; j < 2; ++j) for (l = 0; l < LANES; ++l) sc[j * LANES + l] = {name}_SC[j];")
+    exit_early = fp.early_exit(spec)
+    check = tail = ""
+    if exit_early:  # a skipped sample counts the 2 n0 substeps it would have taken, as in the scalar kernel
+        frozen, tail_f = fp.metrics_tail_functions(spec, nx + 1)
+        code += [lane_function(frozen, "l_frozen"), lane_function(tail_f, "l_tail", (1,))]
+        check, tail = _early_exit_c(name, ps, cfg.n_samples,
+                                    f"\n      for (l = 0; l < LANES; ++l) total[l] += (double)(2 * {cfg.substeps});")
+    yd = fp.reference_samples(spec)
+    consts.append(f"static const double {name}_YD[{len(yd)}] = {{{', '.join(repr(float(v)) for v in yd)}}};")
+    Ts, tol = cfg.Ts, spec.substep_tol
+    code.append(f"""
+/* n[l] RK4 substeps of the plant from zs (x = zs[0..3], i = zs[{nx}]) for the lanes with on[l], into out */
+static void {name}_run(const long long* n, const int* on, const double* zs, double tk, const double* p, double* out,
+                       double* cur, double* nxt, double* ib, double* tt, double* hh) {{
+  const double* a[5]; double* r[1];
+  long long j, top = 0;
+  int l, q;
+  for (l = 0; l < LANES; ++l) {{
+    hh[l] = {Ts!r} / (on[l] ? n[l] : 1);
+    if (on[l] && n[l] > top) top = n[l];
+    ib[l] = zs[{nx} * LANES + l];
+    for (q = 0; q < 4; ++q) cur[q * LANES + l] = zs[q * LANES + l];
+  }}
+  for (j = 0; j < top; ++j) {{
+    for (l = 0; l < LANES; ++l) tt[l] = tk + (double)j * hh[l];
+    a[0] = cur; a[1] = ib; a[2] = tt; a[3] = hh; a[4] = p; r[0] = nxt; l_trial(a, r);
+    for (l = 0; l < LANES; ++l) if (on[l] && j < n[l]) for (q = 0; q < 4; ++q) cur[q * LANES + l] = nxt[q * LANES + l];
+  }}
+  for (l = 0; l < LANES; ++l) if (on[l]) for (q = 0; q < 4; ++q) out[q * LANES + l] = cur[q * LANES + l];
+}}""")
+    body = f"""    double *za = w, *zb = za + {nz} * LANES, *xa = zb + {nz} * LANES, *xb = xa + 4 * LANES;
+    double *cur = xb + 4 * LANES, *nxt = cur + 4 * LANES, *ib = nxt + 4 * LANES, *tt = ib + LANES;
+    double *hh = tt + LANES, *fz = hh + LANES, *sc = fz + LANES, *tk = sc + 2 * LANES, *tmp;
+    double err[LANES], total[LANES], d;
+    long long n[LANES], m[LANES];
+    int lev[LANES], lev0[LANES], dead[LANES], pend[LANES], k, any, q;
+    (void)fz; (void)tmp;
+{init}
+    for (l = 0; l < LANES; ++l) {{ total[l] = 0; lev0[l] = 0; }}
+    for (k = 0; k < {cfg.n_samples}; ++k) {{
+      *tk = (double)k * {Ts!r};
+      a[0] = za; a[1] = tk; a[2] = X[0]; a[3] = {ps}; r[0] = zb; l_ctrl(a, r);
+      for (l = 0; l < LANES; ++l) {{
+        dead[l] = !(zb[{parts['alive']} * LANES + l] > 0);
+        lev[l] = dead[l] ? 0 : lev0[l];
+        n[l] = (long long){cfg.substeps} << lev[l];
+        pend[l] = 1;
+      }}
+      {name}_run(n, pend, zb, *tk, {ps}, xa, cur, nxt, ib, tt, hh);
+      for (;;) {{
+        for (l = 0; l < LANES; ++l) m[l] = 2 * n[l];
+        {name}_run(m, pend, zb, *tk, {ps}, xb, cur, nxt, ib, tt, hh);
+        any = 0;
+        for (l = 0; l < LANES; ++l) {{
+          if (!pend[l]) continue;
+          err[l] = 0;
+          d = fabs(xb[l] - xa[l]) / sc[l]; if (!(d <= err[l])) err[l] = d;
+          d = {Ts!r} * fabs(xb[LANES + l] - xa[LANES + l]) / sc[l]; if (!(d <= err[l])) err[l] = d;
+          d = fabs(xb[2 * LANES + l] - xa[2 * LANES + l]) / sc[LANES + l]; if (!(d <= err[l])) err[l] = d;
+          d = fabs(xb[3 * LANES + l] - xa[3 * LANES + l]) / sc[LANES + l]; if (!(d <= err[l])) err[l] = d;
+          if (dead[l] || !(err[l] > {tol!r}) || lev[l] == {adaptive.MAX_DOUBLINGS}) {{ pend[l] = 0; continue; }}
+          for (q = 0; q < 4; ++q) xa[q * LANES + l] = xb[q * LANES + l];
+          n[l] *= 2; ++lev[l]; any = 1;
+        }}
+        if (!any) break;
+      }}
+      for (l = 0; l < LANES; ++l) {{
+        lev0[l] = (lev[l] > 0 && err[l] * {adaptive.COARSEN!r} < {tol!r}) ? lev[l] - 1 : lev[l];
+        total[l] += (double)(2 * n[l]);
+        for (q = 0; q < 4; ++q) zb[q * LANES + l] = xb[q * LANES + l];
+      }}
+      a[0] = zb; a[1] = {name}_YD + k; a[2] = {ps}; r[0] = za; l_acc(a, r);{check}
+    }}{tail}
+    a[0] = za; a[1] = X[0]; a[2] = {ps}; r[0] = Y[0]; l_finish(a, r);
+    for (l = 0; l < LANES; ++l) Y[1][l] = total[l];"""
+    wsize = (2 * nz + 4 * 4 + 3 + 1 + 2) * LANES + 1
+    return "\n".join([f"/* lane kernel {name}: {spec.label} over {LANES} runs per call (ehss_sym.lanes) */",
+                      *_header(avx2), *code, *consts,
+                      _external(name, ins, [("stats", nst), ("substeps", 1)], wsize, body)])
+
+
+ENABLED = os.environ.get("EHSS_LANES", "1") != "0"
+"""Whether the batch path uses lanes (``EHSS_LANES=0`` in the environment turns them off; the numbers
+are the same either way)."""
+
+
+@lru_cache(maxsize=None)
+def _lane_kernel(spec) -> ca.Function | None:
+    from . import fastpath as fp
+
+    compiler = fp.find_compiler()
+    if compiler is None:
+        return None
+    try:
+        source = kernel_source(spec)
+        return fp.load_kernel(spec.label + f"_l{LANES}", source, compiler)
+    except (LaneError, RuntimeError, OSError) as exc:
+        fp._say_once(f"lanes-{spec.label}", f"lane kernel for {spec.label} not available ({str(exc)[:200]}); "
+                                            "batches use the scalar kernel (same numbers)")
+        return None
+
+
+def lane_kernel(spec) -> ca.Function | None:
+    """The compiled lane kernel of ``spec`` (cached like the scalar kernels), or None when lanes do not
+    apply, there is no compiler or CasADi's C has a statement the rewriter does not know."""
+    if not (ENABLED and applies(spec)):
+        return None
+    return _lane_kernel(spec.structure())
