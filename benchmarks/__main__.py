@@ -266,14 +266,17 @@ def batch_accurate(sc, setting, out: dict, log) -> None:
 
 
 def _without_lanes(fn):
-    """fn() with the batch path's SIMD lanes off (``ehss_sym.lanes``; the same numbers, the scalar kernel)."""
-    from ehss_sym import batch, lanes
+    """fn() with the batch path's SIMD lanes off (``ehss_sym.lanes``; the same numbers, the scalar kernel).
+    The persistent worker pools are closed before and after, so that their forked workers see the switch."""
+    from ehss_sym import batch, executor, lanes
 
+    executor._shutdown_pools()
     lanes.ENABLED = False
     batch.batch_function.cache_clear()
     try:
         return fn()
     finally:
+        executor._shutdown_pools()
         lanes.ENABLED = True
         batch.batch_function.cache_clear()
 

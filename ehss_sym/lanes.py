@@ -1,8 +1,13 @@
-"""SIMD lanes: the fixed-step ``metrics`` kernel over ``LANES`` runs at once (the batch path).
+"""SIMD lanes: a fast-path kernel over ``LANES`` runs at once.
 
-Why: a batch runs the same straight-line code for every gain set, and one RK4 right-hand side is
-about a hundred scalar operations with no branches (CasADi writes ``if_else`` as a select). Four
-runs side by side in the 4 x 64-bit lanes of an AVX2 register do four of them per instruction.
+Why: a batch runs the same straight-line code for every gain set (and a robust local phase for
+every member plant), and one RK4 right-hand side is about a hundred scalar operations with no
+branches (CasADi writes ``if_else`` as a select). Four runs side by side in the 4 x 64-bit lanes of
+an AVX2 register do four of them per instruction.
+
+What is laned: the ``metrics`` kernels, fixed-step and adaptive (``batch.evaluate_batch``: the
+batch API, the tuner's global phase, Monte Carlo robustness), and the fixed-step ``objective``
+kernels with or without sensitivities (``tuning.problem``: the members of a robust local phase).
 
 How: CasADi's C for each SX Function of the kernel (``fold_step``, ``fold_finish``, ``fold_init``
 and the two Functions of ``fastpath.EARLY_EXIT``) is rewritten statement by statement into GCC
@@ -15,6 +20,9 @@ the constants and what is computed from them alone) stay scalar, so ``sin(2 pi f
 once per sample and not once per lane. Every lane performs the IEEE operations of the scalar
 kernel in the same order (``-ffp-contract=off``: no fused multiply-add), so a lane's result is the
 scalar kernel's, bit for bit (tested on runs that finish, stop and diverge).
+
+An adaptive lane keeps its own substep count: a pass steps to the largest count of the lanes it
+serves and holds each lane once its own count is reached (``adaptive_kernel_source``).
 
 The early exit of the scalar kernel (``fastpath.EARLY_EXIT``) needs every lane of a block frozen:
 until then a stopped lane keeps stepping its frozen plant, which gives the same numbers (the
@@ -47,9 +55,9 @@ class LaneError(ValueError):
 _V = r"a\d+"
 _NUM = r"-?(?:\d+\.?\d*(?:e[-+]?\d+)?|casadi_inf)"
 _FUN1 = {"sqrt": "v_sqrt", "sin": "v_sin", "cos": "v_cos", "exp": "v_exp", "log": "v_log", "tanh": "v_tanh",
-         "casadi_fabs": "v_fabs", "casadi_sq": "v_sq"}
+         "casadi_fabs": "v_fabs", "casadi_sq": "v_sq", "casadi_sign": "v_sign"}
 _FUN2 = {"casadi_fmax": "v_fmax", "casadi_fmin": "v_fmin"}
-_SCALAR_FUN = {"casadi_fabs": "fabs", "casadi_sq": "v_sq1", "casadi_fmax": "lib_fmax", "casadi_fmin": "lib_fmin"}
+_SCALAR_FUN = {"casadi_fabs": "fabs", "casadi_sq": "v_sq1", "casadi_sign": "v_sign1", "casadi_fmax": "lib_fmax", "casadi_fmin": "lib_fmin"}
 
 PRELUDE = r"""
 #include <math.h>
@@ -65,6 +73,10 @@ static inline vd VSEL(vd c, vd x, vd y) { vl m = (c != 0); return (vd)(((vl)x & 
 static inline vd v_fabs(vd a) { return (vd)((vl)a & ((vl){} + 0x7FFFFFFFFFFFFFFFLL)); }
 static inline vd v_sq(vd a) { return a * a; }
 static inline double v_sq1(double a) { return a * a; }
+static inline double v_sign1(double x) { return x < 0 ? -1 : x > 0 ? 1 : x; } /* CasADi's casadi_sign */
+static inline vd v_sign(vd a) {
+  vl neg = (a < 0), pos = (a > 0);
+  return (vd)(((vl)BC(-1.) & neg) | ((vl)BC(1.) & pos) | ((vl)a & ~(neg | pos))); }
 static double (*volatile lib_fmax)(double, double) = fmax; /* the library's, never GCC's inline one */
 static double (*volatile lib_fmin)(double, double) = fmin;
 static inline int all_lanes(vl m) { int l; for (l = 0; l < LANES; ++l) if (!m[l]) return 0; return 1; }
@@ -109,6 +121,11 @@ def _function_body(f: ca.Function) -> list[str]:
     return [s.strip() for s in m[1].splitlines() if s.strip()]
 
 
+def _literal(text: str) -> str:
+    """A constant of CasADi's C in the lane C (``casadi_inf`` is CasADi's macro for INFINITY)."""
+    return text.replace("casadi_inf", "INFINITY")
+
+
 def translate(statements: list[str], uniform_args: tuple[int, ...] = ()) -> list[str]:
     """Lane C of CasADi's SX statements (module docstring). Inputs ``arg[i]`` hold nnz x LANES values,
     element j of lane l at ``arg[i][j * LANES + l]``, except the ``uniform_args``, which hold one
@@ -128,10 +145,10 @@ def translate(statements: list[str], uniform_args: tuple[int, ...] = ()) -> list
     def assign(dst: str, operands: list[str], vec_expr, sca_expr) -> None:
         vs = [o for o in operands if re.fullmatch(_V, o)]
         if all(o in uniform for o in vs):
-            out.append(f"  s{dst[1:]}={sca_expr([ref(o, False) if o in vs else o for o in operands])};")
+            out.append(f"  s{dst[1:]}={sca_expr([ref(o, False) if o in vs else _literal(o) for o in operands])};")
             uniform.add(dst)
         else:
-            out.append(f"  {dst}={vec_expr([ref(o, True) if o in vs else o for o in operands])};")
+            out.append(f"  {dst}={vec_expr([ref(o, True) if o in vs else _literal(o) for o in operands])};")
             uniform.discard(dst)
 
     for s in statements:
@@ -158,7 +175,7 @@ def translate(statements: list[str], uniform_args: tuple[int, ...] = ()) -> list
             continue
         m = re.fullmatch(rf"({_V})=({_NUM});", s)
         if m:
-            out.append(f"  s{m[1][1:]}={'INFINITY' if m[2] == 'casadi_inf' else m[2]};")
+            out.append(f"  s{m[1][1:]}={_literal(m[2])};")
             uniform.add(m[1])
             continue
         m = re.fullmatch(rf"({_V})=\(({_V}|{_NUM})([-+*/])({_V})\);", s)
@@ -220,8 +237,9 @@ def has_avx2() -> bool:
 
 
 def applies(spec) -> bool:
-    """Lanes serve the ``metrics`` kernels (the batch path), fixed-step or adaptive."""
-    return spec.kind == "metrics"
+    """Lanes serve the ``metrics`` kernels (the batch path), fixed-step or adaptive, and the fixed-step
+    ``objective`` kernels (the members of a robust local phase)."""
+    return spec.kind == "metrics" or spec.substep_tol is None
 
 
 def _header(avx2: bool | None) -> list[str]:
@@ -235,11 +253,12 @@ def _header(avx2: bool | None) -> list[str]:
     return head
 
 
-def _external(name: str, ins: list[tuple[str, int]], outs: list[tuple[str, int]], wsize: int, body: str) -> str:
+def _external(name: str, ins: list[tuple[str, int]], outs: list[tuple[str, int]], wsize: int, body: str,
+              nres: int = 2) -> str:
     """CasADi's external-Function interface for ``name``: dense inputs and outputs of n x LANES (column l
     = run l) around ``body``, which sees them transposed: ``X[k]`` (element j of lane l at
     ``X[k][j * LANES + l]``) for input k, ``Y[k]`` for output k, then ``w`` (wsize doubles) and
-    ``a``/``r`` (5 argument and 2 result pointers) for its own calls."""
+    ``a``/``r`` (5 argument and ``nres`` result pointers) for its own calls."""
     def sparsity(n: int) -> str:
         cols = ", ".join(str(n * c) for c in range(LANES + 1))
         rows = ", ".join(str(r) for _ in range(LANES) for r in range(n))
@@ -267,7 +286,7 @@ EXPORT const long long* {name}_sparsity_in(long long i) {{ return i >= 0 && i < 
 EXPORT const long long* {name}_sparsity_out(long long i) {{ return i >= 0 && i < {nout} ? {name}_spo[i] : 0; }}
 EXPORT int {name}_work(long long* sz_arg, long long* sz_res, long long* sz_iw, long long* sz_w) {{
   if (sz_arg) *sz_arg = {nin} + 5;
-  if (sz_res) *sz_res = {nout} + 2;
+  if (sz_res) *sz_res = {nout} + {nres};
   if (sz_iw) *sz_iw = 0;
   if (sz_w) *sz_w = {tot_in + tot_out} * LANES + {wsize};
   return 0;
@@ -319,20 +338,22 @@ def _early_exit_c(name: str, ps: str, n_samples: int, per_sample: str = "") -> t
 
 
 def kernel_source(spec, avx2: bool | None = None) -> str:
-    """C source of the lane kernel of ``spec`` (a fixed-step ``metrics`` kernel): a CasADi external
-    Function ``g (ng x LANES) [, p (np x LANES)] -> stats (n_metrics x LANES)``, column l = run l,
-    computing for each column what ``fastpath.kernel(spec)`` computes (its loop driver, lane-wise)."""
+    """C source of the lane kernel of ``spec``: a CasADi external Function with the inputs and outputs of
+    ``fastpath.kernel(spec)``, each n x LANES (column l = run l), computing for each column what that
+    kernel computes (its loop driver, lane-wise): ``g [, p] -> stats`` (``metrics``) or
+    ``g [, p] -> J, dJ, ks, ...`` (``objective``, with its sensitivities)."""
     from . import fastpath as fp
 
     if not applies(spec):
-        raise LaneError("lanes serve the metrics kernels only")
+        raise LaneError("lanes serve the metrics kernels and the fixed-step objective kernels")
     spec = spec.structure()
     if spec.substep_tol is not None:
         return adaptive_kernel_source(spec, avx2)
     step, finish, Z0 = fp.kernel_functions(spec)
     cfg = spec.cfg
     name = spec.label + f"_l{LANES}"
-    nz, ng, nst = step.size1_in(0), step.size1_in(3), finish.size1_out(0)
+    nz, ng = step.size1_in(0), step.size1_in(3)
+    outs = [(finish.name_out(k), finish.nnz_out(k)) for k in range(finish.n_out())]
     parts = [lane_function(step, "l_step", (1, 2)), lane_function(finish, "l_finish")]
     ins = [("g", ng)]
     if spec.param_input:
@@ -356,13 +377,13 @@ def kernel_source(spec, avx2: bool | None = None) -> str:
       a[0] = za; a[1] = tk; a[2] = {name}_YD + k; a[3] = X[0]; a[4] = {ps}; r[0] = zb; l_step(a, r);
       tmp = za; za = zb; zb = tmp;{check}
     }}{tail_c}
-    a[0] = za; a[1] = X[0]; a[2] = {ps}; r[0] = Y[0]; l_finish(a, r);"""
+    a[0] = za; a[1] = X[0]; a[2] = {ps};{"".join(f" r[{k}] = Y[{k}];" for k in range(len(outs)))} l_finish(a, r);"""
     consts = [f"static const double {name}_YD[{len(yd)}] = {{{', '.join(repr(float(v)) for v in yd)}}};"]
     if not spec.param_input:
         consts.append(f"static const double {name}_Z0[{nz}] = {{{', '.join(fp._c_double(v) for v in Z0)}}};")
     return "\n".join([f"/* lane kernel {name}: {spec.label} over {LANES} runs per call (ehss_sym.lanes) */",
                       *_header(avx2), *parts, *consts,
-                      _external(name, ins, [("stats", nst)], (2 * nz + 1) * LANES + 1, body)])
+                      _external(name, ins, outs, (2 * nz + 1) * LANES + 1, body, max(2, len(outs)))])
 
 
 def adaptive_kernel_source(spec, avx2: bool | None = None) -> str:
@@ -504,3 +525,25 @@ def lane_kernel(spec) -> ca.Function | None:
     if not (ENABLED and applies(spec)):
         return None
     return _lane_kernel(spec.structure())
+
+
+def run_columns(spec, G: np.ndarray, P: np.ndarray | None = None) -> list[dict] | None:
+    """The kernel of ``spec`` on each column of G (ng x n) [and P (np x n)] through its lane kernel,
+    LANES columns per call (the last block padded with copies of the last column): one dict of
+    numpy arrays per column, shaped as ``fastpath.kernel(spec)`` returns them. None when there is
+    no lane kernel (then the caller runs the scalar one)."""
+    lk = lane_kernel(spec)
+    if lk is None:
+        return None
+    from .fastpath import kernel
+
+    shapes = {kernel(spec).name_out(k): kernel(spec).size_out(k) for k in range(lk.n_out())}
+    n = G.shape[1]
+    cols = [G] + ([P] if spec.param_input else [])
+    out: list[dict] = []
+    for b in range(0, n, LANES):
+        idx = [min(c, n - 1) for c in range(b, b + LANES)]
+        res = lk.call([np.ascontiguousarray(x[:, idx]) for x in cols])
+        for j in range(min(LANES, n - b)):
+            out.append({k: np.array(v)[:, j].reshape(shapes[k], order="F") for k, v in zip(lk.name_out(), res)})
+    return out

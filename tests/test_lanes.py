@@ -156,3 +156,30 @@ def test_an_unknown_statement_falls_back_to_the_scalar_kernel(monkeypatch, capsy
     lanes._lane_kernel.cache_clear()
     assert same_bits(out, np.array(kernel(spec).map(4)(G)))
     assert "batches use the scalar kernel" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("derivatives", [True, False])
+def test_robust_members_through_lanes_give_the_scalar_kernels_values(monkeypatch, derivatives):
+    """DesignProblem.member_values over 6 members of the practical set (blocks of 4 and 2 lanes):
+    the same J, c and gradients as each member through the scalar kernel (lanes off)."""
+    from tuning.problem import DesignProblem
+    from tuning.space import SearchSpace
+    from tuning.uncertainty import load_uncertainty, sample
+    from ehss_sym.gains import default_gains, gains_vector
+    from ehss_sym.margins import DesignMargins
+
+    sc = load_scenario("paper")
+    cfg = loop_config(sc, "adrc", "sampled", "rk", 2)
+    space = SearchSpace.build("adrc", ["k1", "k2", "beta1", "beta2", "beta3", "Kp", "Kd"],
+                              gains_vector(default_gains("adrc")), {})
+    members = (sc, *sample(sc, load_uncertainty("practical", sc), 5, seed=4))
+    u = np.full(space.n, 0.45)
+    values = {}
+    for on in (True, False):
+        monkeypatch.setattr(lanes, "ENABLED", on)
+        prob = DesignProblem(space, cfg, members, DesignMargins(pressure=0.05, stroke_mm=5.0))
+        values[on] = prob.member_values(u, derivatives=derivatives)
+        assert (lanes.lane_kernel(prob._spec(0, derivatives)) is not None) == on
+    for field in ("J", "c", "qmax", "ks") + (("dJ", "dc") if derivatives else ()):
+        assert same_bits(getattr(values[True], field), getattr(values[False], field)), field
+    assert np.all(np.isfinite(values[True].J))

@@ -22,6 +22,7 @@ from functools import cached_property
 
 import numpy as np
 
+from ehss_sym import lanes
 from ehss_sym.batch import structure_groups
 from ehss_sym.closedloop import LoopConfig
 from ehss_sym.fastpath import KernelSpec, kernel
@@ -125,14 +126,27 @@ class DesignProblem:
                 kernel(self._spec(m, derivatives), self.compiled)
 
     def _outputs(self, g, which, derivatives: bool) -> list[dict]:
-        """Kernel outputs for the members ``which`` (in order), in worker processes when there are several."""
+        """Kernel outputs for the members ``which`` (in order), in worker processes when there are several.
+
+        Consecutive members of one structure run LANES at a time in one call of the lane kernel
+        (``ehss_sym.lanes``: each member's numbers are the scalar kernel's, bit for bit)."""
         ex = self.executor
-        items = [(self._spec(m, derivatives), self.compiled, g, self._params[m]) for m in which]
-        if ex is not None and getattr(ex, "workers", 1) > 1 and len(which) > 1:
+        items = []
+        for m in which:
+            spec = self._spec(m, derivatives)
+            if items and items[-1][0] == spec and len(items[-1][3]) < lanes.LANES:
+                items[-1][3].append(self._params[m])
+            else:
+                items.append((spec, self.compiled, g, [self._params[m]]))
+        if ex is not None and getattr(ex, "workers", 1) > 1 and len(items) > 1:
             for spec in dict.fromkeys(it[0] for it in items):  # build (or load) once here: workers find it on disk
                 kernel(spec, self.compiled)
-            return ex.map(_member_outputs, items)
-        return [_member_outputs(it) for it in items]
+                if self.compiled:
+                    lanes.lane_kernel(spec)
+            blocks = ex.map(_member_outputs, items)
+        else:
+            blocks = [_member_outputs(it) for it in items]
+        return [out for block in blocks for out in block]
 
     @cached_property
     def _params(self) -> list[np.ndarray]:
@@ -176,10 +190,15 @@ class DesignProblem:
         return float(np.max(values.ks[:, rows] - values.qmax[:, rows]))
 
 
-def _member_outputs(item) -> dict:
-    """Worker task: (spec, compiled, g, p) -> the kernel's J, ks, qmax (and dJ, dks with sensitivities)
-    as numpy arrays."""
-    spec, compiled, g, p = item
+def _member_outputs(item) -> list[dict]:
+    """Worker task: (spec, compiled, g, [p, ...]) -> per plant p the kernel's J, ks, qmax (and dJ, dks
+    with sensitivities) as numpy arrays; several plants through the lane kernel when there is one."""
+    spec, compiled, g, plants = item
+    keep = ("J", "dJ", "ks", "dks", "qmax")
+    if compiled and len(plants) > 1:
+        G = np.tile(np.asarray(g, float)[:, None], (1, len(plants)))
+        outs = lanes.run_columns(spec, G, np.column_stack(plants))
+        if outs is not None:
+            return [{k: o[k] for k in keep if k in o} for o in outs]
     f = kernel(spec, compiled)
-    out = f(g=g, p=p)
-    return {k: np.array(out[k]) for k in ("J", "dJ", "ks", "dks", "qmax") if k in out}
+    return [{k: np.array(v[k]) for k in keep if k in v} for v in (f(g=g, p=p) for p in plants)]
