@@ -106,7 +106,8 @@ def _edge_function() -> ca.Function:
     x, y = ca.SX.sym("x"), ca.SX.sym("y")
     outs = [ca.fmax(x, y), ca.fmin(x, y), ca.fabs(x), ca.sqrt(x), ca.sin(x), ca.cos(y), ca.exp(x), ca.log(y),
             ca.tanh(x), x**2, x < y, x <= y, x == y, x != y, ca.logic_and(x, y), ca.logic_or(x, y),
-            ca.logic_not(x), -x, x / y, x - y, ca.if_else(x < y, x, y), ca.if_else(x > 0, y, 0), 3 * x + 2]
+            ca.logic_not(x), -x, x / y, x - y, ca.if_else(x < y, x, y), ca.if_else(x > 0, y, 0), 3 * x + 2,
+            ca.sign(x), x - np.inf]
     return ca.Function("edge", [x, y], [ca.vertcat(*outs)], ["x", "y"], ["out"])
 
 
