@@ -14,8 +14,9 @@ and the two Functions of ``fastpath.EARLY_EXIT``) is rewritten statement by stat
 vector code (``vector_size``, also understood by clang): ``aN=(aI*aJ)`` becomes the same
 expression on vectors, a comparison becomes a lane mask turned into 1.0/0.0, ``c?x:y`` a bitwise
 select, ``fabs`` a sign-bit clear, ``fmax`` a select (the C library's ``fmax`` on a tie or a NaN),
-``sqrt`` a vector square root; ``sin``, ``exp``, ``log`` ... call the
-scalar libm once per lane. Values that do not depend on the lane (the sample time, the reference,
+``sqrt`` a vector square root; ``sin``, ``exp``, ``log`` ... call the scalar libm once per
+distinct argument (bit pattern) among the lanes: once in all for the disturbance of plants that
+differ in its amplitude only, or for adaptive lanes on the same substep grid. Values that do not depend on the lane (the sample time, the reference,
 the constants and what is computed from them alone) stay scalar, so ``sin(2 pi f t_k)`` is called
 once per sample and not once per lane. Every lane performs the IEEE operations of the scalar
 kernel in the same order (``-ffp-contract=off``: no fused multiply-add), so a lane's result is the
@@ -91,10 +92,11 @@ static inline vd v_fmin(vd a, vd b) {
   for (l = 0; l < LANES; ++l) r[l] = lib_fmin(a[l], b[l]);
   return r; }
 static inline vd v_sqrt(vd a) { vd r; int l; for (l = 0; l < LANES; ++l) r[l] = sqrt(a[l]); return r; }
-static inline int same_lanes(vd a) { int l; for (l = 1; l < LANES; ++l) if (!(a[l] == a[0])) return 0; return 1; }
-#define LANE1(NAME, F) static inline vd NAME(vd a) { vd r; int l; \
-  if (same_lanes(a)) return BC(F(a[0])); \
-  for (l = 0; l < LANES; ++l) r[l] = F(a[l]); return r; }
+#define LANE1(NAME, F) static inline vd NAME(vd a) { vd r; vl b = (vl)a; int l, m; \
+  for (l = 0; l < LANES; ++l) { \
+    for (m = 0; m < l && b[m] != b[l]; ++m) {} \
+    r[l] = m < l ? r[m] : F(a[l]); } \
+  return r; }
 LANE1(v_sin, sin)
 LANE1(v_cos, cos)
 LANE1(v_exp, exp)
