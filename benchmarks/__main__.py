@@ -41,6 +41,7 @@ from ehss_sym.batch import CHUNK_RUNS, batch_metrics, default_threads, evaluate_
 from ehss_sym.executor import get_executor
 from ehss_sym.fastpath import METRIC_NAMES, KernelSpec, kernel
 from ehss_sym.gains import GAIN_NAMES
+from ehss_sym.lanes import LANES
 from ehss_sym.simulation import loop_config, resolve_scenario
 
 from . import scipy_loop
@@ -301,14 +302,15 @@ def dask_throughput(sc, setting, out: dict, log, runs: int = 10000) -> None:
         a = evaluate_batch(spec, G, executor=ex)
         t_dask = time.perf_counter() - t0
         small = G[:, :512]
-        t1 = median_time(lambda: evaluate_batch(spec, small, executor=ex, chunk=1), 1, warmup=0)
+        # tasks of one lane block (LANES runs, the smallest chunk that still runs in lanes) against 64 runs
+        t1 = median_time(lambda: evaluate_batch(spec, small, executor=ex, chunk=LANES), 1, warmup=0)
         t64 = median_time(lambda: evaluate_batch(spec, small, executor=ex), 1, warmup=0)
     b = evaluate_batch(spec, G, executor=get_executor(w))
     out["dask_identical_to_pool"] = a.tobytes() == b.tobytes()
     out["dask_local_runs_per_s"] = runs / t_dask
     out["pool_runs_per_s"] = runs / t_pool
     out["dask_over_pool"] = t_pool / t_dask
-    out["dask_task_overhead_ms"] = 1e3 * (t1 - t64) / (512 - 512 / CHUNK_RUNS)
+    out["dask_task_overhead_ms"] = 1e3 * (t1 - t64) / (512 / LANES - 512 / CHUNK_RUNS)
     out["dask_workers"] = w
     out["dask_batch_runs"] = runs
     log(f"dask LocalCluster ({w} workers) {runs} runs: {runs / t_dask:.0f} runs/s, local pool {runs / t_pool:.0f} "
@@ -526,7 +528,7 @@ def markdown(res: dict) -> str:
         f"| {fmt(f.get('dask_local_runs_per_s'), '.0f')} | | |",
         f"| Dask / local pool on the same batch (`dask_over_pool`) | {fmt(f.get('dask_over_pool'), '.2f')} | >= 0.7 | "
         f"{met('dask_over_pool', 0.7)} |",
-        f"| Dask per-task overhead [ms] (chunk of 1 vs {CHUNK_RUNS}) | {fmt(f.get('dask_task_overhead_ms'), '.2f')} | | |",
+        f"| Dask per-task overhead [ms] (chunk of {LANES} vs {CHUNK_RUNS} runs) | {fmt(f.get('dask_task_overhead_ms'), '.2f')} | | |",
         f"| default `python -m tuning.optimize`, cold cache [s] | {fmt(f.get('tune_default_wall_s'), '.1f')} | <= 150 | "
         f"{met('tune_default_wall_s', 150, 'low')} |",
         f"| default `python -m tuning.optimize`, warm cache [s] | {fmt(f.get('tune_default_wall_warm_s'), '.1f')} | | |",
