@@ -124,6 +124,8 @@ class DesignProblem:
         for m in sorted(set(self._structures)):
             for derivatives in (True, False):
                 kernel(self._spec(m, derivatives), self.compiled)
+                if self.compiled and len(self.members) > 1:  # several members: they run in lanes
+                    lanes.lane_kernel(self._spec(m, derivatives))
 
     def _outputs(self, g, which, derivatives: bool) -> list[dict]:
         """Kernel outputs for the members ``which`` (in order), in worker processes when there are several.

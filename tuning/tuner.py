@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ehss_sym import lanes
 from ehss_sym.batch import batch_metrics, structure_groups
 from ehss_sym.gains import gains_dict, gains_from_vector
 from ehss_sym.margins import DesignMargins
@@ -347,8 +348,10 @@ class RunJob:
 
 
 def _build_items(tasks) -> list[tuple[str, TuneTask]]:
-    """The kernels the tasks' runs use, as items of ``_prebuild``: each task's two objective kernels,
-    and the batch kernels of each distinct loop once (sets of one controller share them)."""
+    """The kernels the tasks use, as items of ``_prebuild``: each task's two objective kernels, the batch
+    kernels of each distinct loop once (sets of one controller share them), and for a robust set the
+    batch kernels of its trust check's member re-runs (``check_cfg``; built in the parent at the end
+    otherwise, one after the other)."""
     items, seen = [], set()
     for t in tasks:
         items.append(("problem", t))
@@ -356,6 +359,9 @@ def _build_items(tasks) -> list[tuple[str, TuneTask]]:
         if key not in seen:
             seen.add(key)
             items.append(("batch", t))
+        if t.robust and t.check_cfg is not None and t.check_cfg != t.cfg and (t.check_cfg, "check") not in seen:
+            seen.add((t.check_cfg, "check"))
+            items.append(("check", t))
     return items
 
 
@@ -365,9 +371,13 @@ def _prebuild(item: tuple[str, TuneTask]) -> None:
     if what == "problem":
         DesignProblem(t.space, t.cfg, t.members, t.margins, t.ks_rho, t.compiled).build()
         return
-    u = np.full(t.space.n, 0.5)
+    u = np.full((lanes.LANES, t.space.n), 0.5)  # one block of lanes: the lane kernels are built too
     firsts = [idx[0] + 1 for idx in structure_groups(t.members[1:])]  # one member of each structure
-    Evaluator(t.space, t.cfg, t.members[:1] + tuple(t.members[k] for k in firsts), t.margins, t.compiled)(u)
+    members = t.members[:1] + tuple(t.members[k] for k in firsts)
+    if what == "check":  # exact_members' kernels: every member structure as a plant input, in lanes
+        exact_members(t.check_cfg, t.members[:1] + members * lanes.LANES, t.space.gains(u[0]), t.margins, t.compiled)
+        return
+    Evaluator(t.space, t.cfg, members, t.margins, t.compiled)(u)
 
 
 def run_job(item, executor=None) -> tuple[GlobalRun, "Answer | None", float]:
