@@ -4,10 +4,11 @@
 kernel (``ehss_sym.fastpath``) over the columns of a gain matrix (and, with ``plants``, of a
 parameter matrix: the ``param_input`` kernel) with ``Function.map``, in chunks of a fixed size
 mapped by the executor (``ehss_sym.executor``: local forked processes or Dask; ``evaluate_batch``).
-A fixed-step kernel runs 4 columns per call in SIMD lanes (``ehss_sym.lanes``; the same numbers,
-bit for bit). Each run gives what ``simulate`` gives for MAE and status (R8): ``invalid`` (|y| reached the stroke V0/A1: the MAE covers the samples
-before) or ``diverged`` (a non-finite state) stop the sums; ``left_domain`` when a pressure
-left [Pr, Ps] over the valid samples; else ``ok``. No NaN is returned as a number (None).
+A compiled kernel runs 4 columns per call in SIMD lanes (``ehss_sym.lanes``; the same numbers, bit
+for bit). Each run gives what ``simulate`` gives for MAE and status (R8): ``invalid`` (|y| reached
+the stroke V0/A1: the MAE covers the samples before) or ``diverged`` (a non-finite state) stop the
+sums; ``left_domain`` when a pressure left [Pr, Ps] over the valid samples; else ``ok``. No NaN is
+returned as a number (None).
 Only the fixed-step ``rk`` integrator is batched (CVODES cannot be expanded into the kernel).
 """
 from __future__ import annotations

@@ -16,9 +16,10 @@ expression on vectors, a comparison becomes a lane mask turned into 1.0/0.0, ``c
 select, ``fabs`` a sign-bit clear, ``fmax`` a select (the C library's ``fmax`` on a tie or a NaN),
 ``sqrt`` a vector square root; ``sin``, ``exp``, ``log`` ... call the scalar libm once per
 distinct argument (bit pattern) among the lanes: once in all for the disturbance of plants that
-differ in its amplitude only, or for adaptive lanes on the same substep grid. Values that do not depend on the lane (the sample time, the reference,
-the constants and what is computed from them alone) stay scalar, so ``sin(2 pi f t_k)`` is called
-once per sample and not once per lane. Every lane performs the IEEE operations of the scalar
+differ in its amplitude only, or for adaptive lanes on the same substep grid. Values that do not
+depend on the lane (the sample time, the reference, the constants and what is computed from them
+alone) stay scalar, so ``sin(2 pi f t_k)`` of a fixed-step kernel is called once per sample and
+not once per lane. Every lane performs the IEEE operations of the scalar
 kernel in the same order (``-ffp-contract=off``: no fused multiply-add), so a lane's result is the
 scalar kernel's, bit for bit (tested on runs that finish, stop and diverge).
 
@@ -539,7 +540,8 @@ def run_columns(spec, G: np.ndarray, P: np.ndarray | None = None) -> list[dict] 
         return None
     from .fastpath import kernel
 
-    shapes = {kernel(spec).name_out(k): kernel(spec).size_out(k) for k in range(lk.n_out())}
+    scalar = kernel(spec)
+    shapes = {scalar.name_out(k): scalar.size_out(k) for k in range(scalar.n_out())}
     n = G.shape[1]
     cols = [G] + ([P] if spec.param_input else [])
     out: list[dict] = []
