@@ -48,6 +48,20 @@ def test_lane_kernel_gives_the_scalar_kernels_bits(ctrl, substeps):
 
 
 @pytest.mark.parametrize("ctrl", ["pd", "adrc"])
+@pytest.mark.parametrize("plant, mode", [("full", "continuous"), ("reduced", "sampled")])
+def test_lane_kernel_on_the_other_plant_and_mode(ctrl, plant, mode):
+    """The reduced plant (no chambers: no early exit) and the continuous-time controller."""
+    from dataclasses import replace
+
+    sc = replace(load_scenario("paper"), plant=plant)
+    spec = KernelSpec(sc, loop_config(sc, ctrl, mode, "rk", 2), "metrics")
+    G = np.array(GAINS[ctrl], float).T
+    scalar = np.array(kernel(spec).map(G.shape[1])(G))
+    laned = np.array(batch._lane_batch(lanes.lane_kernel(spec), spec, G.shape[1])(G))
+    assert same_bits(laned, scalar)
+
+
+@pytest.mark.parametrize("ctrl", ["pd", "adrc"])
 @pytest.mark.parametrize("param_input", [False, True])
 def test_adaptive_lane_kernel_gives_the_scalar_kernels_bits(ctrl, param_input):
     """Step doubling per lane: each lane's substep counts (output ``substeps``) and states are its own."""
