@@ -175,11 +175,12 @@ def test_an_unknown_statement_falls_back_to_the_scalar_kernel(monkeypatch, capsy
 
 @pytest.mark.parametrize("derivatives", [True, False])
 def test_robust_members_through_lanes_give_the_scalar_kernels_values(monkeypatch, derivatives):
-    """DesignProblem.member_values over 6 members of the practical set (blocks of 4 and 2 lanes):
-    the same J, c and gradients as each member through the scalar kernel (lanes off)."""
+    """DesignProblem.member_values over 6 members of the practical set and, between them, one on a move
+    (another structure: its own kernel): blocks of 4 and 2 lanes and a block of one, put back in the
+    members' order; the same J, c and gradients as each member through the scalar kernel (lanes off)."""
     from tuning.problem import DesignProblem
     from tuning.space import SearchSpace
-    from tuning.uncertainty import load_uncertainty, sample
+    from tuning.uncertainty import load_uncertainty, move_scenario, sample
     from ehss_sym.gains import default_gains, gains_vector
     from ehss_sym.margins import DesignMargins
 
@@ -187,14 +188,15 @@ def test_robust_members_through_lanes_give_the_scalar_kernels_values(monkeypatch
     cfg = loop_config(sc, "adrc", "sampled", "rk", 2)
     space = SearchSpace.build("adrc", ["k1", "k2", "beta1", "beta2", "beta3", "Kp", "Kd"],
                               gains_vector(default_gains("adrc")), {})
-    members = (sc, *sample(sc, load_uncertainty("practical", sc), 5, seed=4))
+    drawn = sample(sc, load_uncertainty("practical", sc), 5, seed=4)
+    members = (sc, *drawn[:2], move_scenario(drawn[2], 0.4, 0.75), *drawn[2:])
     u = np.full(space.n, 0.45)
-    values = {}
-    for on in (True, False):
-        monkeypatch.setattr(lanes, "ENABLED", on)
-        prob = DesignProblem(space, cfg, members, DesignMargins(pressure=0.05, stroke_mm=5.0))
-        values[on] = prob.member_values(u, derivatives=derivatives)
-        assert (lanes.lane_kernel(prob._spec(0, derivatives)) is not None) == on
+    prob = DesignProblem(space, cfg, members, DesignMargins(pressure=0.05, stroke_mm=5.0))
+    laned = prob.member_values(u, derivatives=derivatives)
+    assert lanes.lane_kernel(prob._spec(0, derivatives)) is not None
+    assert prob._spec(3, derivatives) != prob._spec(0, derivatives)
+    monkeypatch.setattr(lanes, "ENABLED", False)
+    alone = [prob.member_values(u, [m], derivatives=derivatives) for m in range(len(members))]  # one by one
     for field in ("J", "c", "qmax", "ks") + (("dJ", "dc") if derivatives else ()):
-        assert same_bits(getattr(values[True], field), getattr(values[False], field)), field
-    assert np.all(np.isfinite(values[True].J))
+        assert same_bits(getattr(laned, field), np.concatenate([getattr(v, field) for v in alone])), field
+    assert np.all(np.isfinite(laned.J)) and len(set(laned.J)) == len(members)

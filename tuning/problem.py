@@ -130,25 +130,31 @@ class DesignProblem:
     def _outputs(self, g, which, derivatives: bool) -> list[dict]:
         """Kernel outputs for the members ``which`` (in order), in worker processes when there are several.
 
-        Consecutive members of one structure run LANES at a time in one call of the lane kernel
-        (``ehss_sym.lanes``: each member's numbers are the scalar kernel's, bit for bit)."""
+        Members of one structure run LANES at a time in one call of the lane kernel (``ehss_sym.lanes``:
+        each member's numbers are the scalar kernel's, bit for bit), in their order within the structure."""
         ex = self.executor
-        items = []
-        for m in which:
-            spec = self._spec(m, derivatives)
-            if items and items[-1][0] == spec and len(items[-1][3]) < lanes.LANES:
-                items[-1][3].append(self._params[m])
-            else:
-                items.append((spec, self.compiled, g, [self._params[m]]))
+        by_spec: dict[KernelSpec, list[int]] = {}
+        for pos, m in enumerate(which):
+            by_spec.setdefault(self._spec(m, derivatives), []).append(pos)
+        items, places = [], []
+        for spec, positions in by_spec.items():
+            for b in range(0, len(positions), lanes.LANES):
+                block = positions[b:b + lanes.LANES]
+                items.append((spec, self.compiled, g, [self._params[which[p]] for p in block]))
+                places.append(block)
         if ex is not None and getattr(ex, "workers", 1) > 1 and len(items) > 1:
-            for spec in dict.fromkeys(it[0] for it in items):  # build (or load) once here: workers find it on disk
+            for spec in by_spec:  # build (or load) once here: workers find it on disk
                 kernel(spec, self.compiled)
                 if self.compiled:
                     lanes.lane_kernel(spec)
             blocks = ex.map(_member_outputs, items)
         else:
             blocks = [_member_outputs(it) for it in items]
-        return [out for block in blocks for out in block]
+        out: list[dict] = [{}] * len(which)
+        for block, outs in zip(places, blocks):
+            for p, o in zip(block, outs):
+                out[p] = o
+        return out
 
     @cached_property
     def _params(self) -> list[np.ndarray]:
