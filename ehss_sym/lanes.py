@@ -230,8 +230,9 @@ def lane_function(f: ca.Function, cname: str, uniform_args: tuple[int, ...] = ()
     return "\n".join([f"static void {cname}(const double* const* arg, double* const* res) {{", *body, "}"])
 
 
+@lru_cache(maxsize=1)
 def has_avx2() -> bool:
-    """Whether this x86-64 Linux CPU has AVX2 (then the lane code is compiled for it)."""
+    """Whether this x86-64 Linux CPU has AVX2 (then the lane code is compiled for it; read once)."""
     try:
         text = Path("/proc/cpuinfo").read_text(encoding="ascii", errors="replace")
     except OSError:
