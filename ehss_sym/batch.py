@@ -83,22 +83,11 @@ CHUNK_RUNS = 64
 def batch_function(spec: KernelSpec, n: int, compiled: bool = True) -> ca.Function:
     """The kernel of ``spec`` mapped serially over n columns (parallelism: ``evaluate_batch``)."""
     if compiled and n >= lanes.LANES:
-        lk = lanes.lane_kernel(spec)
-        if lk is not None:
-            return _lane_batch(lk, spec, n)
+        f = lanes.lane_map(spec, n)
+        if f is not None:
+            return f
     f = kernel(spec, compiled)
     return f if n == 1 else f.map(n, "serial")
-
-
-def _lane_batch(lk: ca.Function, spec: KernelSpec, n: int) -> ca.Function:
-    """The lane kernel (``ehss_sym.lanes``) over n columns: blocks of LANES runs, the last block padded
-    with copies of the last run (their results are dropped). Same numbers as the scalar kernel."""
-    L = lanes.LANES
-    blocks = -(-n // L)
-    ins = [ca.MX.sym(nm, lk.size1_in(k), n) for k, nm in enumerate(lk.name_in())]
-    padded = [ca.horzcat(x, ca.repmat(x[:, n - 1], 1, blocks * L - n)) if blocks * L > n else x for x in ins]
-    outs = lk.map(blocks, "serial").call(padded)
-    return ca.Function(f"{lk.name()}_x{n}", ins, [o[:, :n] for o in outs], lk.name_in(), lk.name_out())
 
 
 def _eval_chunk(task) -> np.ndarray:

@@ -247,6 +247,8 @@ def applies(spec) -> bool:
 
 
 def _header(avx2: bool | None) -> list[str]:
+    """The lane C's preamble: LANES, the AVX2 target where the CPU has it (``avx2`` None: ask it), the
+    vector helpers and the export macro."""
     use = has_avx2() if avx2 is None else avx2
     head = ["#include <math.h>", f"#define LANES {LANES}"]
     if use:
@@ -316,12 +318,12 @@ EXPORT int {name}(const double** arg, double** res, long long* iw, double* w0, i
 def function_source(f: ca.Function, name: str, avx2: bool | None = None) -> str:
     """C source of the SX Function ``f`` (dense inputs and outputs) over LANES runs, as a CasADi external
     ``name``: input k of n_k x LANES, column l = run l (for checking the rewriter against CasADi's C)."""
+    if f.n_in() > 5 or f.n_out() > 2:
+        raise LaneError("function_source takes at most 5 inputs and 2 outputs")
     ins = [(f.name_in(k), f.nnz_in(k)) for k in range(f.n_in())]
     outs = [(f.name_out(k), f.nnz_out(k)) for k in range(f.n_out())]
     calls = "\n".join([f"    a[{k}] = X[{k}];" for k in range(len(ins))] + [f"    r[{k}] = Y[{k}];" for k in range(len(outs))])
     body = calls + "\n    l_f(a, r);"
-    if len(ins) > 5 or len(outs) > 2:
-        raise LaneError("function_source takes at most 5 inputs and 2 outputs")
     return "\n".join([f"/* {name}: {f.name()} over {LANES} lanes (ehss_sym.lanes) */", *_header(avx2),
                       lane_function(f, "l_f"), _external(name, ins, outs, 0, body)])
 
@@ -531,24 +533,35 @@ def lane_kernel(spec) -> ca.Function | None:
     return _lane_kernel(spec.structure())
 
 
-def run_columns(spec, G: np.ndarray, P: np.ndarray | None = None) -> list[dict] | None:
-    """The kernel of ``spec`` on each column of G (ng x n) [and P (np x n)] through its lane kernel,
-    LANES columns per call (the last block padded with copies of the last column): one dict of
-    numpy arrays per column, shaped as ``fastpath.kernel(spec)`` returns them. None when there is
-    no lane kernel (then the caller runs the scalar one)."""
+def lane_map(spec, n: int) -> ca.Function | None:
+    """The lane kernel of ``spec`` over n columns, with the scalar kernel's input and output names and
+    each output n_k x n: blocks of LANES runs, the last block padded with copies of the last column
+    (their results are dropped). None when there is no lane kernel (``lane_kernel``)."""
     lk = lane_kernel(spec)
-    if lk is None:
+    return None if lk is None else _lane_map(lk, n)
+
+
+@lru_cache(maxsize=256)
+def _lane_map(lk: ca.Function, n: int) -> ca.Function:
+    blocks = -(-n // LANES)
+    ins = [ca.MX.sym(nm, lk.size1_in(k), n) for k, nm in enumerate(lk.name_in())]
+    padded = [ca.horzcat(x, ca.repmat(x[:, n - 1], 1, blocks * LANES - n)) if blocks * LANES > n else x for x in ins]
+    outs = lk.map(blocks, "serial").call(padded)
+    return ca.Function(f"{lk.name()}_x{n}", ins, [o[:, :n] for o in outs], lk.name_in(), lk.name_out())
+
+
+def run_columns(spec, G: np.ndarray, P: np.ndarray | None = None) -> list[dict] | None:
+    """The kernel of ``spec`` on each column of G (ng x n) [and P (np x n)] through ``lane_map``: one
+    dict of numpy arrays per column, shaped as ``fastpath.kernel(spec)`` returns them. None when there
+    is no lane kernel (then the caller runs the scalar one)."""
+    n = G.shape[1]
+    f = lane_map(spec, n)
+    if f is None:
         return None
     from .fastpath import kernel
 
     scalar = kernel(spec)
     shapes = {scalar.name_out(k): scalar.size_out(k) for k in range(scalar.n_out())}
-    n = G.shape[1]
-    cols = [G] + ([P] if spec.param_input else [])
-    out: list[dict] = []
-    for b in range(0, n, LANES):
-        idx = [min(c, n - 1) for c in range(b, b + LANES)]
-        res = lk.call([np.ascontiguousarray(x[:, idx]) for x in cols])
-        for j in range(min(LANES, n - b)):
-            out.append({k: np.array(v)[:, j].reshape(shapes[k], order="F") for k, v in zip(lk.name_out(), res)})
-    return out
+    res = f.call([G] + ([P] if spec.param_input else []))
+    return [{k: np.array(v)[:, j].reshape(shapes[k], order="F") for k, v in zip(f.name_out(), res)}
+            for j in range(n)]

@@ -37,9 +37,8 @@ def test_lane_kernel_gives_the_scalar_kernels_bits(ctrl, substeps):
     spec = KernelSpec(sc, loop_config(sc, ctrl, "sampled", "rk", substeps), "metrics")
     G = np.array(GAINS[ctrl], float).T  # not a multiple of LANES: the last block is padded
     scalar = np.array(kernel(spec).map(G.shape[1])(G))
-    lk = lanes.lane_kernel(spec)
-    assert lk is not None
-    laned = np.array(batch._lane_batch(lk, spec, G.shape[1])(G))
+    assert lanes.lane_kernel(spec) is not None
+    laned = np.array(lanes.lane_map(spec, G.shape[1])(G))
     assert same_bits(laned, scalar)
     reasons = set(scalar[3])
     assert 0.0 in reasons and 1.0 in reasons  # runs that finish and runs that stop are both covered
@@ -57,7 +56,7 @@ def test_lane_kernel_on_the_other_plant_and_mode(ctrl, plant, mode):
     spec = KernelSpec(sc, loop_config(sc, ctrl, mode, "rk", 2), "metrics")
     G = np.array(GAINS[ctrl], float).T
     scalar = np.array(kernel(spec).map(G.shape[1])(G))
-    laned = np.array(batch._lane_batch(lanes.lane_kernel(spec), spec, G.shape[1])(G))
+    laned = np.array(lanes.lane_map(spec, G.shape[1])(G))
     assert same_bits(laned, scalar)
 
 
@@ -77,7 +76,7 @@ def test_adaptive_lane_kernel_gives_the_scalar_kernels_bits(ctrl, param_input):
         P[P_NAMES.index("m")] *= 1 + 0.2 * rng.uniform(-1, 1, n)
         args.append(P)
     scalar = [np.array(v) for v in kernel(spec).map(n).call(args)]
-    laned = [np.array(v) for v in batch._lane_batch(lanes.lane_kernel(spec), spec, n).call(args)]
+    laned = [np.array(v) for v in lanes.lane_map(spec, n).call(args)]
     assert len(laned) == 2 and all(same_bits(a, b) for a, b in zip(laned, scalar))
     assert len(set(scalar[1].ravel())) > 2  # the lanes did take different substep counts
 
@@ -94,7 +93,7 @@ def test_lane_kernel_with_plants_as_inputs():
     P[P_NAMES.index("fb_freq"), 8:] *= 1.3  # the last block: lanes with different frequencies
     G = np.tile(np.array([[47.6], [14.7]]), (1, n)) * (1 + 0.1 * rng.uniform(-1, 1, (2, n)))
     scalar = np.array(kernel(spec).map(n)(G, P))
-    laned = np.array(batch._lane_batch(lanes.lane_kernel(spec), spec, n)(G, P))
+    laned = np.array(lanes.lane_map(spec, n)(G, P))
     assert same_bits(laned, scalar)
 
 
