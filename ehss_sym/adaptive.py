@@ -22,8 +22,11 @@ derivative of the discretisation wherever the count does not switch (a switch is
 size of the local error, below tol). The coarse trial passes carry no sensitivities; the 2n pass
 with sensitivities supplies x_2n itself. Output ``substeps``: total substeps of the accepted passes.
 
-Compiled: a C driver (written here) around CasADi's code of five small SX Functions
-(``ad_ctrl``, ``ad_trial``, ``ad_sub``, ``ad_acc``, ``ad_finish``); the virtual-machine fallback
+Compiled: a C driver (written here) around CasADi's code of small SX Functions (``ad_ctrl``,
+``ad_trial``, ``ad_sub``, ``ad_acc``, ``ad_finish``; the metrics kernel's passes all start at
+(x_k, i_k, t_k), so their first RK4 stage is evaluated once per sample by ``ad_k1`` and the first
+substep of each pass is ``ad_trial1``, the same operations as ``ad_trial`` from that stage: 3 % fewer
+instructions per sample at one coarse substep, the same bits); the virtual-machine fallback
 runs the same Functions from a Python loop (a ``casadi.Callback``; slow, same numbers to rounding).
 """
 from __future__ import annotations
@@ -43,8 +46,9 @@ COARSEN = 32.0
 """Start the next sample one level coarser when err < tol / COARSEN (2x margin on RK4's 16)."""
 
 
-def _rk4_substep(ode: ca.Function, x, i, t, h, p):
-    k1 = ode(x, i, t, p)
+def _rk4_substep(ode: ca.Function, x, i, t, h, p, k1=None):
+    """One RK4 substep of the plant with i held; ``k1`` (the first stage, ode(x, i, t)) if known."""
+    k1 = ode(x, i, t, p) if k1 is None else k1
     k2 = ode(x + h / 2 * k1, i, t + h / 2, p)
     k3 = ode(x + h / 2 * k2, i, t + h / 2, p)
     k4 = ode(x + h * k3, i, t + h, p)
@@ -128,6 +132,12 @@ def adaptive_functions(spec) -> dict:
     xs, i_s = ca.SX.sym("x", 4), ca.SX.sym("i")
     trial = ca.Function("ad_trial", [xs, i_s, t, h] + pin, [_rk4_substep(ode, xs, i_s, t, h, p)],
                         ["x", "i", "t", "h"] + pname, ["x_next"], opts)
+    # 2b. the same substep from its first stage: every pass of a sample starts at (x_k, i_k, t_k), so
+    # the C drivers of the metrics kernels evaluate that stage once per sample (``ad_k1``)
+    k1s = ca.SX.sym("k1", 4)
+    first = ca.Function("ad_k1", [xs, i_s, t] + pin, [ode(xs, i_s, t, p)], ["x", "i", "t"] + pname, ["k1"], opts)
+    trial1 = ca.Function("ad_trial1", [xs, i_s, t, h, k1s] + pin, [_rk4_substep(ode, xs, i_s, t, h, p, k1s)],
+                         ["x", "i", "t", "h", "k1"] + pname, ["x_next"], opts)
     # 3. the same substep on Z with the sensitivities of x (the accepted pass)
     if ns:
         if spec.resolved_method == "plant_jacobian":  # > 3 gains (measured: PD 2 gains faster by jtimes)
@@ -165,7 +175,8 @@ def adaptive_functions(spec) -> dict:
                                                scales], ["p"], ["Z0", "scales"], opts)
     else:
         init = ca.Function("ad_init", [], [ca.DM(np.asarray(Z0, float)), ca.DM(scales)], [], ["Z0", "scales"])
-    fns = {"ctrl": ctrl, "trial": trial, "sub": sub, "acc": accf, "finish": finish, "init": init}
+    fns = {"ctrl": ctrl, "trial": trial, "k1": first, "trial1": trial1, "sub": sub, "acc": accf, "finish": finish,
+           "init": init}
     for f in fns.values():
         assert f is None or not f.has_free()
     alive = nx + 1 + 3 if not objective else None  # the metrics kernel's 'alive' flag in Z
@@ -347,7 +358,11 @@ def kernel_source(spec) -> str:
     if exit_early:  # fastpath.EARLY_EXIT: Z = (X, i, acc), the accumulators from nx + 1 on
         fns["frozen"], fns["tail"] = metrics_tail_functions(spec, nx + 1)
     cg = ca.CodeGenerator(name, {"with_header": False, "with_export": True})
-    order = [k for k in ("ctrl", "trial", "sub", "acc", "finish", "init", "frozen", "tail") if fns.get(k) is not None]
+    shared = not ns  # the metrics kernel's passes share their first stage (``ad_k1``, ``ad_trial1``)
+    if not shared:
+        fns["k1"] = fns["trial1"] = None
+    order = [k for k in ("ctrl", "trial", "k1", "trial1", "sub", "acc", "finish", "init", "frozen", "tail")
+             if fns.get(k) is not None]
     cname = {k: f"{name}_{k}" for k in order}
     for k in order:
         f = fns[k]
@@ -379,9 +394,21 @@ def kernel_source(spec) -> str:
       xb = zr;"""
         accept = "    if (zr == zc) zc = zb; else zd = zb;\n    zb = zr;"
     else:
-        second = f"      if ({name}_run(2 * n, zb, zb + {nx}, sc[0], p, xb, xt, sc, a, r, iw, ws)) return 1;"
+        second = f"      if ({name}_run(2 * n, zb, zb + {nx}, sc[0], p, xb, xt, sc, a, r, iw, ws, k1b)) return 1;"
         accept = "    for (q = 0; q < 4; ++q) zb[q] = xb[q];"
     dead = f"!(zb[{parts['alive']}] > 0)" if parts["alive"] is not None else "0"
+    if shared:  # the first stage at (x_k, i_k, t_k), once per sample, and the substeps that start from it
+        k1_call = f"""
+    a[0] = zb; a[1] = zb + {nx}; a[2] = sc; a[3] = p; r[0] = k1b;
+    if ({cname['k1']}(a, r, iw, ws, 0)) return 1;"""
+        first = f"""    if (j == 0 && k1) {{
+      a[4] = k1;{" a[5] = p;" if spec.param_input else ""}
+      if ({cname['trial1']}(a, r, iw, ws, 0)) return 1;
+      tmp = cur; cur = nxt; nxt = tmp;
+      continue;
+    }}"""
+    else:
+        k1_call = first = ""
     if exit_early:  # the run has stopped and its plant is frozen: only the surrogate's terms are left
         check = f"""
     a[0] = za; a[1] = p; r[0] = &frz;
@@ -414,19 +441,20 @@ CASADI_SYMBOL_EXPORT int {name}_work(casadi_int* sz_arg, casadi_int* sz_res, cas
   if (sz_arg) *sz_arg = {nin} + a;
   if (sz_res) *sz_res = {nout} + r;
   if (sz_iw) *sz_iw = iw;
-  if (sz_w) *sz_w = {4 * nz + 21} + w;
+  if (sz_w) *sz_w = {4 * nz + 25} + w;
   return 0;
 }}
 static int {name}_run(casadi_int n, const casadi_real* x0, const casadi_real* i, casadi_real tk,
                       const casadi_real* p, casadi_real* xout, casadi_real* xt, casadi_real* sc,
-                      const casadi_real** a, casadi_real** r, casadi_int* iw, casadi_real* ws) {{
+                      const casadi_real** a, casadi_real** r, casadi_int* iw, casadi_real* ws, const casadi_real* k1) {{
   casadi_real *cur = xt, *nxt = xout, *tmp;
   casadi_int j, q;
   sc[4] = {cfg.Ts!r} / n;
   for (q = 0; q < 4; ++q) cur[q] = x0[q];
   for (j = 0; j < n; ++j) {{
     sc[3] = tk + (casadi_real)j * sc[4];
-    a[0] = cur; a[1] = i; a[2] = sc + 3; a[3] = sc + 4; a[4] = p; r[0] = nxt;
+    a[0] = cur; a[1] = i; a[2] = sc + 3; a[3] = sc + 4;{" a[4] = p;" if spec.param_input else ""} r[0] = nxt;
+{first}
     if ({cname['trial']}(a, r, iw, ws, 0)) return 1;
     tmp = cur; cur = nxt; nxt = tmp;
   }}
@@ -440,11 +468,11 @@ CASADI_SYMBOL_EXPORT int {name}(const casadi_real** arg, casadi_real** res, casa
   casadi_real** r = res + {nout};
   casadi_real *za = w, *zb = w + {nz}, *zc = w + {2 * nz}, *zd = w + {3 * nz}, *zr = zc;
   casadi_real *xa = w + {4 * nz}, *xb = xa + 4, *xt = xb + 8, *sc = xt + 4;
-  casadi_real *ws = sc + 5, *tmp, err = 0, total = 0, frz = 0;
+  casadi_real *k1b = sc + 5, *ws = sc + 9, *tmp, err = 0, total = 0, frz = 0;
   const casadi_real* src_;
   casadi_int k, j, n, lev, lev0 = 0, q, dead;
   casadi_real scales[2]; /* s = V0/A1, span = Ps - Pr; sc = (tk, t, h, t_trial, h_trial) */
-  (void)zd; (void)src_; (void)zr; (void)j; (void)tmp; (void)frz;
+  (void)zd; (void)src_; (void)zr; (void)j; (void)tmp; (void)frz; (void)k1b;
   a[0] = p; r[0] = za; r[1] = scales;
   if ({cname['init']}(a, r, iw, ws, 0)) return 1;
   for (k = 0; k < {cfg.n_samples}; ++k) {{
@@ -453,8 +481,8 @@ CASADI_SYMBOL_EXPORT int {name}(const casadi_real** arg, casadi_real** res, casa
     if ({cname['ctrl']}(a, r, iw, ws, 0)) return 1;
     dead = {dead};
     lev = dead ? 0 : lev0;
-    n = (casadi_int){cfg.substeps} << lev;
-    if ({name}_run(n, zb, zb + {nx}, sc[0], p, xa, xt, sc, a, r, iw, ws)) return 1;
+    n = (casadi_int){cfg.substeps} << lev;{k1_call}
+    if ({name}_run(n, zb, zb + {nx}, sc[0], p, xa, xt, sc, a, r, iw, ws, {"k1b" if shared else "0"})) return 1;
     for (;;) {{
       xb = xa + 4;
 {second}

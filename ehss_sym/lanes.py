@@ -16,7 +16,10 @@ expression on vectors, a comparison becomes a lane mask turned into 1.0/0.0, ``c
 select, ``fabs`` a sign-bit clear, ``fmax`` a select (the C library's ``fmax`` on a tie or a NaN),
 ``sqrt`` a vector square root; ``sin``, ``exp``, ``log`` ... call the scalar libm once per
 distinct argument (bit pattern) among the lanes: once in all for the disturbance of plants that
-differ in its amplitude only, or for adaptive lanes on the same substep grid. Values that do not
+differ in its amplitude only, or for adaptive lanes on the same substep grid; ``sin`` also remembers
+the arguments it has seen (``memo_sin``, by bit pattern), because an adaptive sample's passes and
+lanes on neighbouring levels meet the same times again (measured on the accurate batch: 5-7 % of
+the time, same bits). Values that do not
 depend on the lane (the sample time, the reference, the constants and what is computed from them
 alone) stay scalar, so ``sin(2 pi f t_k)`` of a fixed-step kernel is called once per sample and
 not once per lane. Every lane performs the IEEE operations of the scalar
@@ -98,7 +101,21 @@ static inline vd v_sqrt(vd a) { vd r; int l; for (l = 0; l < LANES; ++l) r[l] = 
     for (m = 0; m < l && b[m] != b[l]; ++m) {} \
     r[l] = m < l ? r[m] : F(a[l]); } \
   return r; }
-LANE1(v_sin, sin)
+/* sin remembered by argument bit pattern (a pure function: the same bits in, the same bits out). The
+   disturbance of adaptive lanes is evaluated at times that recur across a sample's passes (a fine pass
+   halves the coarse step) and across lanes on neighbouring levels; per thread, so concurrent calls
+   never share it. A zero entry is sin(+0) = +0, so the zeroed table needs no initialisation. */
+#define MEMO_BITS 8
+static __thread long long memo_key[1 << MEMO_BITS];
+static __thread double memo_val[1 << MEMO_BITS];
+static inline double memo_sin(double x) {
+  long long b; unsigned long long h; double r;
+  memcpy(&b, &x, sizeof b);
+  h = ((unsigned long long)b * 0x9E3779B97F4A7C15ULL) >> (64 - MEMO_BITS);
+  if (memo_key[h] == b) return memo_val[h];
+  r = sin(x); memo_key[h] = b; memo_val[h] = r;
+  return r; }
+LANE1(v_sin, memo_sin)
 LANE1(v_cos, cos)
 LANE1(v_exp, exp)
 LANE1(v_log, log)
@@ -408,6 +425,7 @@ def adaptive_kernel_source(spec, avx2: bool | None = None) -> str:
     name = spec.label + f"_l{LANES}"
     ng, nst = fns["ctrl"].size1_in(2), fns["finish"].size1_out(0)
     code = [lane_function(fns["ctrl"], "l_ctrl", (1,)), lane_function(fns["trial"], "l_trial"),
+            lane_function(fns["k1"], "l_k1", (2,)), lane_function(fns["trial1"], "l_trial1"),
             lane_function(fns["acc"], "l_acc", (1,)), lane_function(fns["finish"], "l_finish")]
     ins = [("g", ng)]
     ps = "0"
@@ -434,10 +452,11 @@ def adaptive_kernel_source(spec, avx2: bool | None = None) -> str:
     consts.append(f"static const double {name}_YD[{len(yd)}] = {{{', '.join(repr(float(v)) for v in yd)}}};")
     Ts, tol = cfg.Ts, spec.substep_tol
     code.append(f"""
-/* n[l] RK4 substeps of the plant from zs (x = zs[0..3], i = zs[{nx}]) for the lanes with on[l], into out */
+/* n[l] RK4 substeps of the plant from zs (x = zs[0..3], i = zs[{nx}]) for the lanes with on[l], into out;
+   k1: the first stage at (zs, tk), shared by every pass of the sample */
 static void {name}_run(const long long* n, const int* on, const double* zs, double tk, const double* p, double* out,
-                       double* cur, double* nxt, double* ib, double* tt, double* hh) {{
-  const double* a[5]; double* r[1];
+                       double* cur, double* nxt, double* ib, double* tt, double* hh, const double* k1) {{
+  const double* a[6]; double* r[1];
   long long j, top = 0;
   int l, q;
   for (l = 0; l < LANES; ++l) {{
@@ -448,14 +467,15 @@ static void {name}_run(const long long* n, const int* on, const double* zs, doub
   }}
   for (j = 0; j < top; ++j) {{
     for (l = 0; l < LANES; ++l) tt[l] = tk + (double)j * hh[l];
-    a[0] = cur; a[1] = ib; a[2] = tt; a[3] = hh; a[4] = p; r[0] = nxt; l_trial(a, r);
+    a[0] = cur; a[1] = ib; a[2] = tt; a[3] = hh; r[0] = nxt;
+    if (j == 0) {{ a[4] = k1; a[5] = p; l_trial1(a, r); }} else {{ a[4] = p; l_trial(a, r); }}
     for (l = 0; l < LANES; ++l) if (on[l] && j < n[l]) for (q = 0; q < 4; ++q) cur[q * LANES + l] = nxt[q * LANES + l];
   }}
   for (l = 0; l < LANES; ++l) if (on[l]) for (q = 0; q < 4; ++q) out[q * LANES + l] = cur[q * LANES + l];
 }}""")
     body = f"""    double *za = w, *zb = za + {nz} * LANES, *xa = zb + {nz} * LANES, *xb = xa + 4 * LANES;
     double *cur = xb + 4 * LANES, *nxt = cur + 4 * LANES, *ib = nxt + 4 * LANES, *tt = ib + LANES;
-    double *hh = tt + LANES, *fz = hh + LANES, *sc = fz + LANES, *tk = sc + 2 * LANES, *tmp;
+    double *hh = tt + LANES, *fz = hh + LANES, *sc = fz + LANES, *tk = sc + 2 * LANES, *k1 = tk + 1, *tmp;
     double err[LANES], total[LANES], d;
     long long n[LANES], m[LANES];
     int lev[LANES], lev0[LANES], dead[LANES], pend[LANES], k, any, q;
@@ -471,10 +491,11 @@ static void {name}_run(const long long* n, const int* on, const double* zs, doub
         n[l] = (long long){cfg.substeps} << lev[l];
         pend[l] = 1;
       }}
-      {name}_run(n, pend, zb, *tk, {ps}, xa, cur, nxt, ib, tt, hh);
+      a[0] = zb; a[1] = zb + {nx} * LANES; a[2] = tk; a[3] = {ps}; r[0] = k1; l_k1(a, r);
+      {name}_run(n, pend, zb, *tk, {ps}, xa, cur, nxt, ib, tt, hh, k1);
       for (;;) {{
         for (l = 0; l < LANES; ++l) m[l] = 2 * n[l];
-        {name}_run(m, pend, zb, *tk, {ps}, xb, cur, nxt, ib, tt, hh);
+        {name}_run(m, pend, zb, *tk, {ps}, xb, cur, nxt, ib, tt, hh, k1);
         any = 0;
         for (l = 0; l < LANES; ++l) {{
           if (!pend[l]) continue;
@@ -498,7 +519,7 @@ static void {name}_run(const long long* n, const int* on, const double* zs, doub
     }}{tail}
     a[0] = za; a[1] = X[0]; a[2] = {ps}; r[0] = Y[0]; l_finish(a, r);
     for (l = 0; l < LANES; ++l) Y[1][l] = total[l];"""
-    wsize = (2 * nz + 4 * 4 + 3 + 1 + 2) * LANES + 1
+    wsize = (2 * nz + 4 * 4 + 3 + 1 + 2 + 4) * LANES + 1
     return "\n".join([f"/* lane kernel {name}: {spec.label} over {LANES} runs per call (ehss_sym.lanes) */",
                       *_header(avx2), *code, *consts,
                       _external(name, ins, [("stats", nst), ("substeps", 1)], wsize, body)])

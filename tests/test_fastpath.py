@@ -370,6 +370,39 @@ def test_adaptive_compiled_equals_vm_and_objective_agrees_with_metrics(controlle
     assert float(m["stats"][0]) == pytest.approx(float(o["J"]), rel=1e-14)
 
 
+@pytest.mark.skipif(not HAVE_CC, reason="no C compiler: nothing is compiled")
+@pytest.mark.parametrize("controller, horizon, g", [("pd", 0.3, TUNED_PD), ("adrc", 0.2, None)])
+def test_adaptive_metrics_kernel_sharing_the_first_stage_gives_the_vms_bits(controller, horizon, g):
+    """The compiled metrics kernel evaluates the first RK4 stage once per sample for all its passes
+    (``ad_k1``, ``ad_trial1``); the VM steps every substep with ``ad_trial``. Same bits, on the tuned PD
+    and on Table II's ADRC up to its stop (where samples refine to 64 substeps and more)."""
+    g = gains_vector(make_gains("adrc")) if g is None else g
+    sp = adaptive_spec(controller, horizon)
+    comp, vm = kernel(sp), vm_kernel(sp)
+    assert comp.class_name() == "External"
+    a, b = comp(g=g), vm(g=g)
+    assert float(a["substeps"]) == float(b["substeps"]) > 2 * round(horizon / sp.cfg.Ts)  # some samples refined
+    x, y = np.array(a["stats"], float).ravel(), np.array(b["stats"], float).ravel()
+    assert np.array_equal(x.view(np.int64), y.view(np.int64))
+
+
+def test_first_stage_substep_is_the_substep_bit_for_bit():
+    """``ad_trial1(x, i, t, h, ad_k1(x, i, t))`` == ``ad_trial(x, i, t, h)`` in every bit, on states near
+    the valve's and the chambers' edges (P at Ps and Pr, a chamber nearly empty, i of both signs)."""
+    from ehss_sym import adaptive
+
+    fns = adaptive.adaptive_functions(adaptive_spec("pd", 0.01).structure())["fns"]
+    par = resolve_scenario("paper", 0.01).params
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        x = [rng.uniform(-0.99, 0.99) * par.stroke, rng.normal(0, 0.5),
+             rng.choice([par.Ps, par.Pr, rng.uniform(par.Pr, par.Ps)]), rng.choice([par.Ps, par.Pr, rng.uniform(par.Pr, par.Ps)])]
+        i, t, h = rng.normal(0, 2), rng.uniform(0, 5), 1e-3 / rng.choice([1, 2, 8, 64])
+        full = np.array(fns["trial"](x, i, t, h), float).ravel()
+        split = np.array(fns["trial1"](x, i, t, h, fns["k1"](x, i, t)), float).ravel()
+        assert np.array_equal(full.view(np.int64), split.view(np.int64))
+
+
 @pytest.mark.parametrize("controller, horizon, g, sens", [("pd", 0.3, TUNED_PD, (0, 1)),
                                                           ("adrc", 0.1, ADRC_G, tuple(range(1, 8)))])
 def test_adaptive_gradients_are_the_exact_derivative_of_the_discretisation(controller, horizon, g, sens):

@@ -142,6 +142,29 @@ def test_every_translated_operation_matches_casadis_c_on_edge_values():
     assert np.array_equal(np.signbit(laned), np.signbit(scalar))
 
 
+def test_remembered_sin_gives_the_librarys_bits_through_collisions_and_repeats():
+    """``memo_sin`` keeps 256 arguments by bit pattern: 4000 arguments (colliding in its table, repeated
+    within and across calls, signed zeros, NaN, infinities, huge) give CasADi's C sin bit for bit."""
+    x = ca.SX.sym("x")
+    f = ca.Function("msin", [x], [ca.sin(x)], ["x"], ["out"])
+    rng = np.random.default_rng(7)
+    base = np.concatenate([rng.uniform(0, 5, 900), 2 * np.pi * 1.0 * rng.uniform(0, 5, 80), EDGE, [1e22, -1e22]])
+    X = np.concatenate([base, rng.choice(base, 4000 - len(base))])  # every value again, in another order
+    assert len(X) % lanes.LANES == 0
+    cg = ca.CodeGenerator("msin_scalar", {"with_header": False, "with_export": True})
+    cg.add(f)
+    compiler = fastpath.find_compiler()
+    scalar_f = ca.external("msin", str(fastpath.build_shared("msin", cg.dump(), compiler)))
+    scalar = np.array(scalar_f.map(len(X))(X[None, :]))
+    name = f"msin_l{lanes.LANES}"
+    lane_f = ca.external(name, str(fastpath.build_shared(name, lanes.function_source(f, name), compiler)))
+    assert "memo_sin" in lanes.function_source(f, name)
+    for _ in range(2):  # the second call starts with the table the first left
+        assert same_bits(np.array(lane_f.map(len(X) // lanes.LANES)(X[None, :])), scalar)
+    neg0 = np.flatnonzero((X == 0) & np.signbit(X))
+    assert len(neg0) and np.all(np.signbit(scalar[0, neg0]))  # sin(-0) = -0, not the table's +0
+
+
 def test_uniform_values_stay_scalar():
     """Statements fed only by the sample time and constants are computed once, as scalars."""
     t, z = ca.SX.sym("t"), ca.SX.sym("z")
