@@ -369,3 +369,37 @@ def test_rk4_x8_leaves_its_stable_range_where_the_tuned_adrc_nears_the_stroke_en
     assert d8["P2_over_span"] > 0.1 and d8["worst"] == "P2" and 0.26 <= d8["worst_t_s"] <= 0.28
     assert d8["y_over_stroke"] < 1e-4
     assert d32["P2_over_span"] < 1e-5 and d32["y_over_stroke"] < 1e-7
+
+
+def _answer(run, mae, certified, passes=True):
+    from tuning.local import Certificate
+    from tuning.tuner import Answer
+
+    cert = Certificate(certified, 1e-6 if certified else 2e-2, KKT_TOL, 0.0, [], "test", 10,
+                       "converged" if certified else "kkt residual above tolerance")
+    return Answer(run, [1.0, 1.0], cert, mae, "ok", True), passes
+
+
+@pytest.mark.parametrize("answers, winner, flag", [
+    # a certified local optimum of another basin does not displace a better trusted answer
+    ([(0, 141.06, True), (1, 102.59, False), (2, 113.41, False)], 1, "certified (KKT 1.0e-06) at 141.1 mm"),
+    # a certified answer within the agreement tolerance (0.5 %) is preferred: the same value, proven
+    ([(0, 102.80, True), (1, 102.59, False)], 0, None),
+    # the best answer fails the trust check: the next one is reported, and the failure is said
+    ([(0, 95.62, False, False), (1, 97.41, False)], 1, "failed the trust check"),
+    # every answer certified: the lowest
+    ([(0, 111.95, True), (1, 111.94, True)], 1, None),
+])
+def test_the_reported_answer_is_the_best_trusted_one_or_a_certified_one_as_good(answers, winner, flag, monkeypatch):
+    """``tuner._winner`` on hand-made answers with a stand-in trust check (its own tests are above)."""
+    from tuning import tuner
+
+    made = [_answer(*a) for a in answers]
+    verdict = {id(a): ok for a, ok in made}
+    monkeypatch.setattr(tuner, "_trust", lambda task, a, ex: {"passed": verdict[id(a)]})
+    task = type("Task", (), {"label": "tuned"})()
+    best, flags = tuner._winner(task, [a for a, _ in made], None)
+    assert best.run == winner
+    assert best.certificate.converged or any("NOT certified" in f for f in flags)
+    if flag:
+        assert any(flag in f for f in flags), flags

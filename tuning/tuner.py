@@ -3,10 +3,11 @@
 ``tune`` runs ``runs`` independent global runs (``tuning.globalsearch``), refines each one's best
 point with the certified local phase (``tuning.local``; two thirds of ``max_iter``, and if no answer
 is certified the best one is polished with the rest, so no answer exceeds ``max_iter``), re-simulates every answer exactly (the
-``metrics`` kernel: exact MAE, status, margins) and picks the winner: the lowest exact MAE among
-the answers that are certified ``converged``, inside the margins and pass the trust checks (the
-other integrator at tight tolerance; a horizon twice as long). It also counts how many
-independent runs reached the winner's value within ``AGREE_RTOL``.
+``metrics`` kernel: exact MAE, status, margins) and picks the winner (``_winner``): the lowest exact
+MAE among the answers that are inside the margins and pass the trust checks (the other integrator
+at tight tolerance; a horizon twice as long), replaced by a certified ``converged`` one if that lies
+within ``AGREE_RTOL`` of it. It also counts how many independent runs reached the winner's value
+within ``AGREE_RTOL``.
 
 Each independent run, its global phase and the local phase from its best point, is one task of the
 executor (``ehss_sym.executor``): the runs go to the workers side by side, each one serial inside
@@ -301,25 +302,7 @@ def _finish(task: TuneTask, outs, executor, say) -> TuneResult:
                 a.iterations += a0.iterations
                 a.certificate.iterations = a.iterations
                 answers[answers.index(a0)] = a
-    flags = []
-    best = None
-    for a in sorted((a for a in answers if a.inside and a.certificate.converged), key=lambda a: a.score):
-        a.check = _trust(task, a, executor)
-        if a.check["passed"]:
-            best = a
-            break
-        flags.append(f"{label}: run {a.run + 1}'s answer failed the trust check: {a.check}")
-    if best is None:
-        uncertified = sorted((a for a in answers if a.inside and not a.certificate.converged), key=lambda a: a.score)
-        flags.append(f"{label}: no answer was certified converged, inside the margins and trusted"
-                     + (f" ({len(uncertified)} inside but not certified)" if uncertified else ""))
-        for a in uncertified:  # report the best trusted one, marked as not converged
-            a.check = _trust(task, a, executor)
-            if a.check["passed"]:
-                best = a
-                flags.append(f"{label}: reported run {a.run + 1}'s answer, NOT certified "
-                             f"({a.certificate.reason}, KKT {a.certificate.optimality:.2e})")
-                break
+    best, flags = _winner(task, answers, executor)
     agree = 0
     if best is not None:
         agree = sum(1 for a in answers if a.inside and abs(a.score - best.score) <= AGREE_RTOL * best.score)
@@ -332,6 +315,47 @@ def _finish(task: TuneTask, outs, executor, say) -> TuneResult:
                          f"inside the domain and margins)")
     return TuneResult(label, ctrl, space, margins, best, answers, granted, agree, flags,
                       busy + time.perf_counter() - t0)
+
+
+def _winner(task: TuneTask, answers: list[Answer], executor) -> tuple[Answer | None, list[str]]:
+    """The reported answer (module docstring) and what the flags say about the choice.
+
+    The best trusted answer ``top`` (lowest exact MAE, inside the margins, passing the trust checks)
+    is reported unless a certified trusted answer lies within ``AGREE_RTOL`` of it: then the best such
+    one is (the same value to the agreement tolerance, and a proven stationary point). A certified
+    answer further above ``top`` is named in a flag, not reported: on the paper scenario with
+    ``--evals 8000 --seed 2`` the ADRC runs ended at 102.59 mm (not certified) and 141.06 mm
+    (certified, KKT 2e-6), and preferring any certified answer reported 141.06 mm, a verdict against
+    ADRC that its own best run refutes."""
+    label, flags = task.label, []
+    inside = sorted((a for a in answers if a.inside), key=lambda a: a.score)
+
+    def trusted(a: Answer) -> bool:
+        if a.check is None:
+            a.check = _trust(task, a, executor)
+            if not a.check["passed"]:
+                flags.append(f"{label}: run {a.run + 1}'s answer failed the trust check: {a.check}")
+        return bool(a.check["passed"])
+
+    top = next((a for a in inside if trusted(a)), None)
+    if top is None:
+        flags.append(f"{label}: no answer was inside the margins and trusted")
+        return None, flags
+    near = (a for a in inside if a.certificate.converged and a.score <= top.score * (1 + AGREE_RTOL))
+    best = next((a for a in near if trusted(a)), None)
+    if best is not None:
+        return best, flags
+    worse = [a for a in inside if a.certificate.converged and a.score > top.score * (1 + AGREE_RTOL)]
+    if not worse:
+        flags.append(f"{label}: no answer was certified converged, inside the margins and trusted "
+                     f"({len(inside)} inside but not certified)")
+    flags.append(f"{label}: reported run {top.run + 1}'s answer, NOT certified ({top.certificate.reason}, "
+                 f"KKT {top.certificate.optimality:.2e})")
+    if worse:
+        flags.append(f"{label}: run {worse[0].run + 1}'s answer is certified (KKT {worse[0].certificate.optimality:.1e}) "
+                     f"at {worse[0].score:.4g} mm, {100 * (worse[0].score / top.score - 1):.1f} % above the "
+                     f"reported one: a local optimum of another basin, not reported")
+    return top, flags
 
 
 def _trust(task: TuneTask, a: Answer, executor) -> dict:
