@@ -148,7 +148,7 @@ def test_remembered_sin_gives_the_librarys_bits_through_collisions_and_repeats()
     x = ca.SX.sym("x")
     f = ca.Function("msin", [x], [ca.sin(x)], ["x"], ["out"])
     rng = np.random.default_rng(7)
-    base = np.concatenate([rng.uniform(0, 5, 900), 2 * np.pi * 1.0 * rng.uniform(0, 5, 80), EDGE, [1e22, -1e22]])
+    base = np.concatenate([rng.uniform(0, 5, 900), 2 * np.pi * rng.uniform(0, 5, 80), EDGE, [1e22, -1e22]])
     X = np.concatenate([base, rng.choice(base, 4000 - len(base))])  # every value again, in another order
     assert len(X) % lanes.LANES == 0
     cg = ca.CodeGenerator("msin_scalar", {"with_header": False, "with_export": True})
@@ -157,8 +157,9 @@ def test_remembered_sin_gives_the_librarys_bits_through_collisions_and_repeats()
     scalar_f = ca.external("msin", str(fastpath.build_shared("msin", cg.dump(), compiler)))
     scalar = np.array(scalar_f.map(len(X))(X[None, :]))
     name = f"msin_l{lanes.LANES}"
-    lane_f = ca.external(name, str(fastpath.build_shared(name, lanes.function_source(f, name), compiler)))
-    assert "memo_sin" in lanes.function_source(f, name)
+    source = lanes.function_source(f, name)
+    assert "memo_sin" in source
+    lane_f = ca.external(name, str(fastpath.build_shared(name, source, compiler)))
     for _ in range(2):  # the second call starts with the table the first left
         assert same_bits(np.array(lane_f.map(len(X) // lanes.LANES)(X[None, :])), scalar)
     neg0 = np.flatnonzero((X == 0) & np.signbit(X))

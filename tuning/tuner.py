@@ -348,7 +348,7 @@ def _winner(task: TuneTask, answers: list[Answer], executor) -> tuple[Answer | N
     worse = [a for a in inside if a.certificate.converged and a.score > top.score * (1 + AGREE_RTOL)]
     if not worse:
         flags.append(f"{label}: no answer was certified converged, inside the margins and trusted "
-                     f"({len(inside)} inside but not certified)")
+                     f"({sum(not a.certificate.converged for a in inside)} inside but not certified)")
     flags.append(f"{label}: reported run {top.run + 1}'s answer, NOT certified ({top.certificate.reason}, "
                  f"KKT {top.certificate.optimality:.2e})")
     if worse:
