@@ -216,3 +216,44 @@ def test_global_run_finds_the_known_global_minimum_and_repeats_with_the_seed():
     assert again.best_fitness == runs[0].best_fitness
     np.testing.assert_array_equal(again.best_u, runs[0].best_u)
     assert runs[0].seed != runs[1].seed
+
+
+class TwoSampleProblem:
+    """J = u0 + u1 with two path samples of y_max: c_1 = 0.5 - u0, c_2 = 0.5 - u1 (solved as c + BACKOFF <= 0),
+    the aggregate rows far from their bounds; the problem shape ``path_certificate`` reads."""
+
+    space = _Space(2, ("a", "b"))
+    active_rows = np.arange(6)
+
+    class cfg:
+        Ts = 1e-3
+
+    def member_values(self, u, which=None, derivatives=True):
+        u = np.asarray(u, float)
+        return Values(np.array([u.sum()]), np.array([[1.0, 1.0]]), np.full((1, 6), -1.0), np.zeros((1, 6, 2)),
+                      np.zeros((1, 8)), np.zeros((1, 8)))
+
+    def path_values(self, u, member=0):
+        c = np.full((6, 2), -1.0)
+        c[0] = [0.5 - u[0] - BACKOFF, 0.5 - u[1] - BACKOFF]
+        dc = np.zeros((6, 2, 2))
+        dc[0, 0] = [-1.0, 0.0]
+        dc[0, 1] = [0.0, -1.0]
+        return c, dc
+
+
+def test_path_certificate_gives_each_sample_its_multiplier_as_solved_by_hand():
+    """At u = (0.5, 0.5) both samples are on their bounds: grad J = (1, 1) = lambda_1 e_0 + lambda_2 e_1,
+    lambda = (1, 1), no slack, residual 0. At u = (0.5, 0.505) sample 2 has slack 0.005: min over lambda_2 of
+    max(|1 - lambda_2|, 0.005 lambda_2) / J, J = 1.005, is at lambda_2 = 1/1.005, residual 0.005 / 1.005^2."""
+    from tuning.local import path_certificate
+
+    at = path_certificate(TwoSampleProblem(), [0.5, 0.5])
+    assert at["below_tolerance"] and at["optimality"] == pytest.approx(0.0, abs=1e-12)
+    assert at["path_constraints"] == 2
+    assert sorted((m["constraint"], m["t_s"], round(m["multiplier"], 9)) for m in at["multipliers"]) == \
+        [("y_max", 1e-3, 1.0), ("y_max", 2e-3, 1.0)]
+    off = path_certificate(TwoSampleProblem(), [0.5, 0.505])
+    assert not off["below_tolerance"]
+    assert off["optimality"] == pytest.approx(0.005 / 1.005**2, rel=1e-6)
+    assert off["gap"] == pytest.approx(0.005 / 1.005**2, rel=1e-6)

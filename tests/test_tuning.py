@@ -403,3 +403,27 @@ def test_the_reported_answer_is_the_best_trusted_one_or_a_certified_one_as_good(
     assert best.certificate.converged or any("NOT certified" in f for f in flags)
     if flag:
         assert any(flag in f for f in flags), flags
+
+
+def test_path_values_are_the_kernels_maxima_sample_by_sample_with_finite_difference_gradients():
+    """Independent truths: the compiled kernel's streamed hard maxima (``qmax``) are the largest per-sample values,
+    and central differences of those maxima (values only, another kernel) give the gradient of the sample
+    where each maximum sits (the argmax does not move within +-h here)."""
+    sc = Scenario(horizon=0.3)
+    cfg = loop_config(sc, "pd", "sampled", "rk", 8)
+    space = SearchSpace.build("pd", ("Kp", "Kd"), [2.0, 0.06])
+    prob = DesignProblem(space, cfg, (sc,), DesignMargins())
+    u = np.array(space.unit([30.0, 0.3]))
+    c, dc = prob.path_values(u)
+    v = prob.member_values(u, [0], derivatives=False)
+    bounds = prob._bounds[0][:6]
+    assert c.shape == (6, cfg.n_samples) and dc.shape == (6, cfg.n_samples, 2)
+    np.testing.assert_allclose(c.max(axis=1), v.qmax[0][:6] - bounds, rtol=0, atol=1e-12)
+    h = 1e-6
+    for j in range(2):
+        e = np.zeros(2)
+        e[j] = h
+        up, down = (prob.member_values(u + s * e, [0], False).qmax[0][:6] for s in (1, -1))
+        fd = (up - down) / (2 * h)
+        k = np.argmax(c, axis=1)
+        np.testing.assert_allclose(dc[np.arange(6), k, j], fd, rtol=1e-4, atol=1e-7)

@@ -81,6 +81,9 @@ class Certificate:
     ``iteration limit``, ``non-finite evaluation``."""
     probe: dict | None = None
     """For a feasible one-plant answer that is not converged: ``descent_probe``'s findings."""
+    path: dict | None = None
+    """For a feasible one-plant answer that is not converged: ``path_certificate``, the same measure against
+    the hard path constraints sample by sample."""
 
     def as_dict(self) -> dict:
         def num(x):
@@ -88,7 +91,7 @@ class Certificate:
 
         return {"converged": self.converged, "optimality": num(self.optimality), "tolerance": self.tolerance,
                 "feasibility": num(self.feasibility), "active": self.active, "method": self.method,
-                "iterations": self.iterations, "reason": self.reason, "probe": self.probe}
+                "iterations": self.iterations, "reason": self.reason, "probe": self.probe, "path": self.path}
 
 
 class _Memo:
@@ -237,6 +240,8 @@ def local_solve(problem: DesignProblem, u0, members=(0,), max_iter: int = 150, k
         cert.reason = "iteration limit"
     if not cert.converged and cert.feasibility <= FEAS_TOL and kind == "single":
         cert.probe = descent_probe(problem, u, members[0])
+        if hasattr(problem, "path_values"):  # a DesignProblem (the tests' stand-in problems have no path)
+            cert.path = path_certificate(problem, u, members[0])
     return LocalResult(u, v, total, memo.count, message, cert)
 
 
@@ -293,6 +298,69 @@ def descent_probe(problem: DesignProblem, u, member: int = 0) -> dict:
             "best_step": best_step, "edge_step": edge, **(why or {})}
 
 
+PATH_WINDOW = 1e-2
+"""Samples whose path constraint lies within this of its bound (normalised) enter ``path_certificate``'s LP;
+one further away could only carry a multiplier at a price of more than 1e-2 per unit (the gap term)."""
+
+
+def path_certificate(problem: DesignProblem, u, member: int = 0, tolerance: float = KKT_TOL) -> dict:
+    """The relative KKT residual of u against the hard path constraints, one per sample and quantity.
+
+    The local phase solves the KS aggregates (``tuning.problem``); the domain itself is c_k <= 0 at every
+    sample. Here every sample within ``PATH_WINDOW`` of its bound (``DesignProblem.path_values``, solved
+    as c_k + BACKOFF <= 0 like the aggregates) gets its own multiplier in ``kkt_residual``'s LP, with the
+    bounds of the box and the aggregate rows that have no path form (a current limit). The aggregate's
+    gradient is sum_k w_k grad c_k (w its softmax weights), so any multiplier mu of an aggregate is the
+    multipliers mu w_k here with the same stationarity: this residual differs from ``certificate``'s only
+    where the samples' own multipliers do better than the aggregate's fixed weights (or pay more slack).
+    Recorded for every feasible one-plant answer that is not converged, as evidence of where its residual
+    comes from: on the paper scenario the ADRC ``tuned`` answer reads 1.2e-3 here against 1.8e-2, all of
+    it complementarity (stationarity needs multipliers on stroke samples 5e-5 .. 4e-4 inside the solved bound),
+    ``tuned_b0`` 2.1e-2 against 5.9e-2. ``gap`` is the complementarity part (relative), ``multipliers`` the
+    largest ones with their sample time. Not a certificate of the answer: the local phase solved the
+    aggregates."""
+    u = np.asarray(u, float)
+    v = problem.member_values(u, [member])
+    c, dc = problem.path_values(u, member)
+    c = c + BACKOFF
+    n = problem.space.n
+    cols, slack, labels = [], [], []
+    for r, k in zip(*np.nonzero(c > -PATH_WINDOW)):
+        cols.append(dc[r, k])
+        slack.append(max(0.0, -float(c[r, k])))
+        labels.append((QUANTITIES[r], float((k + 1) * problem.cfg.Ts)))
+    for j, q in enumerate(problem.active_rows):
+        if q >= 6:  # the current: no sample-by-sample form, its aggregate row
+            cols.append(v.dc[0, j])
+            slack.append(abs(float(v.c[0, j]) + BACKOFF))
+            labels.append((QUANTITIES[q], None))
+    n_path = len(cols)
+    box = _box_columns(u, problem.space.free, n)
+    cols, slack, labels = cols + box[0], slack + box[1], labels + [(name, None) for name in box[2]]
+    scale = max(1.0, abs(float(v.J[0])))
+    opt, lam = kkt_residual(v.dJ[0], np.array(cols).T, np.array(slack), np.full(n, scale), scale)
+    top = sorted(np.flatnonzero(lam > 0), key=lambda i: -lam[i])[:8]
+    below = bool(opt <= tolerance and np.max(c) <= FEAS_TOL)
+    return {"optimality": opt, "tolerance": tolerance, "below_tolerance": below,
+            "window": PATH_WINDOW, "path_constraints": n_path, "gap": float(np.dot(lam, slack)) / scale,
+            "multipliers": [{"constraint": labels[i][0], "t_s": labels[i][1], "multiplier": float(lam[i]),
+                             "slack": float(slack[i])} for i in top]}
+
+
+def _box_columns(u, names, width: int) -> tuple[list, list, list]:
+    """(columns, slacks, labels) of the unit box's bounds written as c <= 0: -u_k <= 0 and u_k - 1 <= 0,
+    each column of length ``width`` (n, or n + 1 with the epigraph variable)."""
+    cols, slack, labels = [], [], []
+    for k, name in enumerate(names):
+        for side, lim, sign in (("lower", 0.0, -1.0), ("upper", 1.0, 1.0)):
+            e = np.zeros(width)
+            e[k] = sign
+            cols.append(e)
+            slack.append(abs(float(u[k]) - lim))
+            labels.append(f"{name} {side} bound")
+    return cols, slack, labels
+
+
 def kkt_residual(grad, A, slack, row_scale, gap_scale: float) -> tuple[float, np.ndarray]:
     """The relative KKT residual of a point and its best multipliers (module docstring), by one LP.
 
@@ -342,13 +410,8 @@ def certificate(problem: DesignProblem, u, members=(0,), iterations: int = 0, tr
             cols.append(np.append(v.dJ[mi], -1.0))
             labels.append(f"J[{m}]")
             slack.append(abs(t - float(v.J[mi])))
-    for k in range(n):
-        for side, lim, sign in (("lower", 0.0, -1.0), ("upper", 1.0, 1.0)):
-            e = np.zeros(n + 1 if epigraph else n)
-            e[k] = sign
-            cols.append(e)
-            labels.append(f"{problem.space.free[k]} {side} bound")
-            slack.append(abs(float(u[k]) - lim))
+    box = _box_columns(u, problem.space.free, n + 1 if epigraph else n)
+    cols, slack, labels = cols + box[0], slack + box[1], labels + box[2]
     grad = np.append(np.zeros(n), 1.0) if epigraph else np.mean(v.dJ, axis=0)
     # stationarity in u is in mm per unit box, relative to the objective; in t (epigraph) it is 1 - sum lambda_J
     row_scale = np.append(np.full(n, scale), 1.0) if epigraph else np.full(n, scale)

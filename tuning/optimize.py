@@ -306,7 +306,7 @@ def run(args, prep, log) -> dict:
         entry = gain_set(sc, task.check_cfg, label, b.gains, margins)
         cert = b.certificate.as_dict()
         entry.update(certificate={k: cert[k] for k in ("converged", "optimality", "tolerance", "method",
-                                                       "iterations", "probe") if cert[k] is not None},
+                                                       "iterations", "probe", "path") if cert[k] is not None},
                      termination=cert["reason"], ks_gap=b.ks_gap, free=list(space.free),
                      agreement={"runs": len(res.global_runs), "within_0.5%": res.agreement},
                      check=b.check)

@@ -18,14 +18,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from functools import cached_property
+from functools import cached_property, lru_cache
 
+import casadi as ca
 import numpy as np
 
 from ehss_sym import lanes
 from ehss_sym.batch import structure_groups
-from ehss_sym.closedloop import LoopConfig
-from ehss_sym.fastpath import KernelSpec, kernel
+from ehss_sym.closedloop import LoopConfig, sample_times
+from ehss_sym.fastpath import KernelSpec, kernel, kernel_functions, reference_samples
 from ehss_sym.gains import GAIN_NAMES
 from ehss_sym.margins import DesignMargins
 from ehss_sym.plant import parameter_vector
@@ -192,10 +193,44 @@ class DesignProblem:
         d = (np.array(dJ), np.array(dc)) if derivatives else (None, None)
         return Values(np.array(J), d[0], np.array(c), d[1], np.array(qmax), np.array(ks))
 
+    def path_values(self, u, member: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """The hard path constraints of one member sample by sample: c (6 x N) and dc/du (6 x N x n).
+
+        Rows: the first six ``QUANTITIES`` (y, P1, P2 at t_1..t_N against their bounds, normalised as
+        ``c``), each sample its own constraint c_k = q_k - bound <= 0. From the trajectory of the objective
+        kernel's step with its forward sensitivities in CasADi's virtual machine (``_trajectory``): the same
+        discretisation as ``member_values``, whose KS aggregates and hard maxima summarise these rows."""
+        spec = self._spec(member, True)
+        g = np.asarray(self.space.gains(u), float)
+        names = GAIN_NAMES[self.cfg.controller]
+        dg_du = np.array([g[names.index(n)] for n in self.space.free]) * self.space.log_span
+        Z = np.array(_trajectory(spec)(g, self._params[member]))
+        nz, ns = Z.shape[0] // (1 + len(spec.sens)), len(spec.sens)
+        S = np.stack([Z[nz * (1 + j):nz * (2 + j)] for j in range(ns)], axis=1)  # vec(dZ/dg): column j at nz (1 + j)
+        par = self.members[member].params
+        s, span = par.stroke, par.Ps - par.Pr
+        sign = np.array([1.0, -1.0, 1.0, -1.0, 1.0, -1.0])[:, None]
+        q = sign * np.array([Z[0] / s, Z[0] / s, (Z[2] - par.Pr) / span, (Z[2] - par.Pr) / span,
+                             (Z[3] - par.Pr) / span, (Z[3] - par.Pr) / span])
+        dq = sign[:, :, None] * np.array([S[0] / s, S[0] / s, S[2] / span, S[2] / span, S[3] / span, S[3] / span])
+        c = q - self._bounds[member][:6, None]
+        return c, np.transpose(dq, (0, 2, 1)) * dg_du
+
     def ks_gap(self, values: Values) -> float:
         """Largest KS over-estimate (KS - hard max) over members and constrained quantities."""
         rows = self.active_rows
         return float(np.max(values.ks[:, rows] - values.qmax[:, rows]))
+
+
+@lru_cache(maxsize=16)
+def _trajectory(spec: KernelSpec) -> ca.Function:
+    """``(g, p) -> Z[:, 1..N]``: the objective kernel's loop state, accumulators and sensitivities after
+    every sample (``fold_step.mapaccum`` in the virtual machine; ``DesignProblem.path_values``)."""
+    step, _, init = kernel_functions(spec)
+    g, p = ca.MX.sym("g", step.size1_in(3)), ca.MX.sym("p", step.size1_in(4))
+    tk = ca.DM(sample_times(spec.cfg)[:-1]).T
+    Z = step.mapaccum("path", spec.cfg.n_samples)(init(p), tk, ca.DM(reference_samples(spec)).T, g, p)
+    return ca.Function("path_trajectory", [g, p], [Z], ["g", "p"], ["Z"])
 
 
 def _member_outputs(item) -> list[dict]:

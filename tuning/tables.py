@@ -29,7 +29,7 @@ def _cert(s):
         return None
     return f"{'converged' if c['converged'] else 'NOT converged'} (KKT {c['optimality']:.1e} <= {c['tolerance']:.0e})" \
         if c["converged"] else ("NOT converged (KKT " + ("n/a" if c["optimality"] is None else f"{c['optimality']:.1e}")
-                                + probe_text(c.get("probe")) + ")")
+                                + probe_text(c.get("probe")) + path_text(c.get("path")) + ")")
 
 
 def probe_text(p) -> str:
@@ -43,6 +43,13 @@ def probe_text(p) -> str:
     elif edge:
         text += f", at step {p['edge_step']:.0e} {edge} crosses its bound"
     return text
+
+
+def path_text(p) -> str:
+    """An uncertified answer's residual against the per-sample path constraints (``tuning.local.path_certificate``)."""
+    if not p or p.get("optimality") is None:
+        return ""
+    return f"; per-sample path constraints: KKT {p['optimality']:.1e}, of it complementarity {p['gap']:.1e}"
 
 
 def _agree(s):

@@ -39,7 +39,7 @@ from ehss_sym.scenario import preset
 from ehss_sym.simulation import simulate
 
 from . import figures, optimize, report_extra
-from .tables import TABLE_FILES, probe_text
+from .tables import TABLE_FILES, path_text, probe_text
 from .bandwidth import adrc_from_bandwidths, bandwidths_of
 from .limits import stroke_bound_closed_form, stroke_bound_samples
 from .robustness import OUTPUT_FILES as ROBUSTNESS_FILES
@@ -276,7 +276,7 @@ def tuning_outcomes(report: dict) -> list[dict]:
                      "worst_mae_mm": s.get("worst_mae_mm"), "converged": cert.get("converged"),
                      "optimality": cert.get("optimality"), "tolerance": cert.get("tolerance"),
                      "termination": s.get("termination"), "agreement": s.get("agreement"),
-                     "probe": cert.get("probe"),
+                     "probe": cert.get("probe"), "path": cert.get("path"),
                      "path_pressure": None if not dev else max(dev["P1_over_span"], dev["P2_over_span"]),
                      "path_y": None if not dev else dev["y_over_stroke"],
                      "path_at": None if not dev else f"{dev['worst']} at {dev['worst_t_s']:.3f} s",
@@ -298,7 +298,7 @@ def tuning_lines(rows: list[dict]) -> list[str]:
             cert = f"converged, KKT {r['optimality']:.1e} <= {r['tolerance']:.0e}"
         else:
             opt = "n/a" if r["optimality"] is None else f"{r['optimality']:.1e}"
-            cert = f"**NOT converged** ({r['termination']}), KKT {opt}" + probe_text(r["probe"])
+            cert = f"**NOT converged** ({r['termination']}), KKT {opt}" + probe_text(r["probe"]) + path_text(r["path"])
         a = r["agreement"]
         agree = "n/a" if not a else f"{a['within_0.5%']}/{a['runs']}"
         path = "n/a" if r["path_pressure"] is None else \
