@@ -88,8 +88,8 @@ def compute_metrics(t, y, yd, current, P1, P2, stop_index, period_samples, refer
         lag_s=lag_s,
         max_abs_error_m=_num(np.max(err)) if len(err) else None,
         max_abs_current=_num(np.max(cur)) if len(cur) else None,
-        p1_min_pa=_num(np.min(P1[:end])),
-        p1_max_pa=_num(np.max(P1[:end])),
-        p2_min_pa=_num(np.min(P2[:end])),
-        p2_max_pa=_num(np.max(P2[:end])),
+        p1_min_pa=_num(np.min(P1[:end])) if end else None,
+        p1_max_pa=_num(np.max(P1[:end])) if end else None,
+        p2_min_pa=_num(np.min(P2[:end])) if end else None,
+        p2_max_pa=_num(np.max(P2[:end])) if end else None,
     )

@@ -97,6 +97,14 @@ class Scenario:
             raise InputError(
                 f"scenario key 'y0' must satisfy |y0| < V0/A1 = {self.params.stroke:.6g} m, got {self.y0!r}"
             )
+        P1, P2 = self.initial_state()[2:]
+        if not math.isfinite(P2):
+            raise InputError(f"the initial pressure P2_0 = (Ps + Pr)/2 of rule R7 is not finite (Ps = {self.params.Ps!r} Pa, "
+                             f"Pr = {self.params.Pr!r} Pa; allowed: a finite sum, or set P2_0)")
+        if not math.isfinite(P1):
+            p = self.params
+            raise InputError(f"the initial pressure P1_0 = P2_0 A2/A1 of rule R7 is not finite (A2 = {p.A2!r} m^2, "
+                             f"A1 = {p.A1!r} m^2; allowed: A2/A1 with a finite P1_0, or set P1_0)")
 
     @property
     def Ts(self) -> float:

@@ -116,6 +116,16 @@ def test_stopped_run_uses_only_samples_before_the_stop():
     assert m.steady_mae_m is None and m.lag_s is None
 
 
+def test_a_run_stopped_at_its_first_sample_has_no_numbers():
+    """stop_index = 0 (the state was outside the domain at t_0): no sample counts, so every metric is None
+    (not NaN, and no reduction over an empty array)."""
+    n = 4
+    nan = np.full(n, np.nan)
+    m = metrics_for(nan, yd=np.zeros(n), n_total=n, stop_index=0, current=np.ones(n - 1), P1=nan, P2=nan)
+    assert (m.mae_m, m.max_abs_error_m, m.max_abs_current) == (None, None, None)
+    assert (m.p1_min_pa, m.p1_max_pa, m.p2_min_pa, m.p2_max_pa) == (None, None, None, None)
+
+
 def test_peak_clipping_lower_bound_on_mae():
     """Independent truth: SPEC 2 note, |y| < V0/A1 in a valid run, so |y_d - y| >= |y_d| - V0/A1 wherever
     |y_d| > V0/A1. Closed form over a period: (2 A cos(th) - s (pi - 2 th))/pi with sin(th) = s/A, = 34.149 mm

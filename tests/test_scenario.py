@@ -134,6 +134,16 @@ def test_horizon_shorter_than_one_sample_is_rejected():
         Scenario(horizon=1e-13)
 
 
+def test_an_initial_pressure_that_rule_r7_makes_infinite_is_rejected(tmp_path):
+    """A2 = 1e300 m^2: P1_0 = P2_0 A2/A1 = 1.025e6 * 1e300 / 1.77e-4 overflows (found by the fault test's
+    random scenario files: the run then had no valid sample and its metrics crashed). An explicit finite
+    P1_0 is still a scenario (the domain check then judges it)."""
+    with pytest.raises(InputError, match="P1_0 = P2_0 A2/A1 of rule R7 is not finite"):
+        load_scenario(toml(tmp_path, "A2 = 1e300\n", name="huge_a2"))
+    sc = load_scenario(toml(tmp_path, "A2 = 1e300\nP1_0 = 1e6\n", name="huge_a2_set"))
+    assert sc.initial_state()[2] == 1e6
+
+
 # --- gains ---------------------------------------------------------------------------------------
 
 def test_parse_gains_pd():
