@@ -26,15 +26,15 @@ class Metrics:
 
     @property
     def mae_mm(self) -> float | None:
-        return None if self.mae_m is None else 1e3 * self.mae_m
+        return None if self.mae_m is None else _num(1e3 * self.mae_m)  # None if mm overflow (|y_d| ~ 1e308)
 
     @property
     def steady_mae_mm(self) -> float | None:
-        return None if self.steady_mae_m is None else 1e3 * self.steady_mae_m
+        return None if self.steady_mae_m is None else _num(1e3 * self.steady_mae_m)
 
     @property
     def lag_ms(self) -> float | None:
-        return None if self.lag_s is None else 1e3 * self.lag_s
+        return None if self.lag_s is None else _num(1e3 * self.lag_s)
 
     def as_dict(self) -> dict:
         out = asdict(self)

@@ -64,6 +64,9 @@ class PlantParameters:
                 raise InputError(f"parameter {name!r} must be >= 0, got {getattr(self, name)!r}")
         if self.Ps <= self.Pr:
             raise InputError(f"parameter 'Ps' must be > Pr = {self.Pr!r}, got {self.Ps!r}")
+        if not math.isfinite(self.V0 / self.A1):
+            raise InputError(f"parameters 'V0' = {self.V0!r} and 'A1' = {self.A1!r} give a half stroke V0/A1 that is "
+                             "not finite (allowed: a finite V0/A1)")
 
     @property
     def stroke(self) -> float:

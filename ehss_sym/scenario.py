@@ -85,6 +85,9 @@ class Scenario:
             if getattr(self, name) <= 0:
                 raise InputError(f"scenario key {name!r} must be > 0, got {getattr(self, name)!r}")
         n = self.horizon * self.fs
+        if not math.isfinite(n):
+            raise InputError(f"scenario keys 'horizon' = {self.horizon!r} s and 'fs' = {self.fs!r} Hz give a number "
+                             "of samples that is not finite (allowed: horizon * fs a finite whole number)")
         if abs(n - round(n)) > 1e-9 * max(1.0, n):
             raise InputError(
                 f"scenario key 'horizon' = {self.horizon!r} s is not a whole number of samples "
@@ -120,7 +123,9 @@ class Scenario:
     def period_samples(self) -> int | None:
         """Samples in one reference period (rounded); None when the reference is not periodic."""
         period = reference_period(self)
-        return None if period is None else int(round(self.fs * period))
+        n = None if period is None else self.fs * period
+        # a period of more samples than a float holds (yd_frequency 5e-324) fits no horizon: as if none
+        return None if n is None or not math.isfinite(n) else int(round(n))
 
     def initial_state(self) -> tuple[float, float, float, float]:
         """Initial plant state (y, v, P1, P2) with rule R7 for unset pressures."""

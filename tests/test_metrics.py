@@ -116,6 +116,14 @@ def test_stopped_run_uses_only_samples_before_the_stop():
     assert m.steady_mae_m is None and m.lag_s is None
 
 
+def test_an_mae_that_overflows_in_millimetres_is_none():
+    """|e| = 1e307 m: the MAE in metres is a float, 1e3 times it is not: mae_mm is None, never inf."""
+    n = 3
+    m = metrics_for(np.zeros(n), yd=np.full(n, 1e307), n_total=n, stop_index=None, current=np.zeros(n - 1),
+                    P1=np.ones(n), P2=np.ones(n))
+    assert m.mae_m == pytest.approx(1e307) and m.mae_mm is None
+
+
 def test_a_run_stopped_at_its_first_sample_has_no_numbers():
     """stop_index = 0 (the state was outside the domain at t_0): no sample counts, so every metric is None
     (not NaN, and no reduction over an empty array)."""

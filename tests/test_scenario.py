@@ -70,6 +70,24 @@ def test_non_finite(tmp_path, text, key):
         load_scenario(toml(tmp_path, text))
 
 
+@pytest.mark.parametrize("text,key", [("V0 = 1.7976931348623157e308\n", "'V0'.*V0/A1 that is not finite"),
+                                      ("fs = 1.7976931348623157e308\n", "'fs'.*not finite"),
+                                      ("horizon = 1.7976931348623157e308\n", "'horizon'.*not finite")])
+def test_finite_values_whose_products_overflow(tmp_path, text, key):
+    """Each value is finite, but V0/A1 (A1 = 1.77e-4) or horizon * fs (5 s, 1 kHz) is 1.8e308 / 1.8e-4 or
+    1.8e308 * 5 = inf: bad input naming both factors (the random scenario-file sweep found them crashing)."""
+    with pytest.raises(InputError, match=key):
+        load_scenario(toml(tmp_path, text))
+
+
+def test_a_reference_period_longer_than_a_float_counts_is_no_period(tmp_path):
+    """yd_frequency = 5e-324 Hz: the period 1/f overflows, so fs * period samples is inf; no horizon holds a
+    period, which is what period_samples None means (no steady MAE, no lag)."""
+    sc = load_scenario(toml(tmp_path, "yd_frequency = 5e-324\n"))
+    assert sc.period_samples is None
+    assert load_scenario("paper").period_samples == 1000
+
+
 @pytest.mark.parametrize("text,key", [
     ("m = 0.0\n", "m"), ("m = -1.0\n", "m"),
     ("V0 = 0.0\n", "V0"), ("V0 = -1e-4\n", "V0"),
