@@ -322,6 +322,8 @@ def path_certificate(problem: DesignProblem, u, member: int = 0, tolerance: floa
     u = np.asarray(u, float)
     v = problem.member_values(u, [member])
     c, dc = problem.path_values(u, member)
+    if not (v.finite and np.all(np.isfinite(c)) and np.all(np.isfinite(dc))):
+        return {"optimality": None, "tolerance": tolerance, "below_tolerance": False, "window": PATH_WINDOW}
     c = c + BACKOFF
     n = problem.space.n
     cols, slack, labels = [], [], []
