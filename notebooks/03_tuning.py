@@ -213,7 +213,8 @@ fig.tight_layout()
 # %% [markdown]
 # ## How the committed answers ended, and where the tuner's RK4 is not resolved
 #
-# Each tuned set of `results/tuned_gains.json` with its certificate, the agreement of its independent
+# Each tuned set of `results/tuned_gains.json` with its certificate (for an uncertified one also the
+# residual against the per-sample path constraints, `certificate.path`), the agreement of its independent
 # runs and `check.path_deviation`: the largest difference of the tuner's RK4 run from CVODES (rtol 1e-10)
 # at any sample, pressures over Ps - Pr. The nominal winners bring the piston within about 1e-4 of the
 # stroke end; there the chamber is almost empty and 8 RK4 steps per sample no longer follow its pressure.
@@ -228,7 +229,8 @@ for s in committed["gain_sets"]:
     path = "n/a (a run stopped)" if dev is None else \
         f"{max(dev['P1_over_span'], dev['P2_over_span']):.1e} of Ps - Pr ({dev['worst']} at {dev['worst_t_s']:.3f} s)"
     print(f"{s['controller']:4s} {s['label']:8s} MAE {s['mae_mm']:7.2f} mm, "
-          f"{'converged' if c['converged'] else 'NOT converged'} (KKT {c['optimality']:.1e}), "
+          f"{'converged' if c['converged'] else 'NOT converged'} (KKT {c['optimality']:.1e}"
+          + ("" if not c.get("path") else f"; per sample {c['path']['optimality']:.1e}") + "), "
           f"{s['agreement']['within_0.5%']}/{s['agreement']['runs']} runs agree, "
           f"RK4 x{s['check']['path_substeps']} vs CVODES: {path}")
 sc_end = PRESETS["paper"].with_horizon(0.5)
