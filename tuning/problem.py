@@ -26,7 +26,7 @@ import numpy as np
 from ehss_sym import lanes
 from ehss_sym.batch import structure_groups
 from ehss_sym.closedloop import LoopConfig, sample_times
-from ehss_sym.fastpath import KernelSpec, kernel, kernel_functions, reference_samples
+from ehss_sym.fastpath import KernelSpec, kernel, kernel_functions, ks_quantities, reference_samples
 from ehss_sym.gains import GAIN_NAMES
 from ehss_sym.margins import DesignMargins
 from ehss_sym.plant import parameter_vector
@@ -165,6 +165,12 @@ class DesignProblem:
     def _bounds(self) -> list[np.ndarray]:
         return [bounds_of(m, self.margins) for m in self.members]
 
+    def _gains(self, u) -> tuple[np.ndarray, np.ndarray]:
+        """The full gain vector at u and d g_free / d u (g = exp(log lo + u log span), ``tuning.space``)."""
+        g = np.asarray(self.space.gains(u), float)
+        names = GAIN_NAMES[self.cfg.controller]
+        return g, np.array([g[names.index(n)] for n in self.space.free]) * self.space.log_span
+
     def member_values(self, u, which=None, derivatives: bool = True) -> Values:
         """Values at u for the members ``which`` (indices; default all), with dJ/du and dc/du or without.
 
@@ -172,9 +178,7 @@ class DesignProblem:
         the cost (``results/benchmarks.md``: MAE, KS and gradient over a forward run), which is what the
         SLSQP line search needs at its trial points."""
         which = range(len(self.members)) if which is None else which
-        g = np.asarray(self.space.gains(u), float)
-        names = GAIN_NAMES[self.cfg.controller]
-        dg_du = np.array([g[names.index(n)] for n in self.space.free]) * self.space.log_span
+        g, dg_du = self._gains(u)
         rows = self.active_rows
         J, dJ, c, dc, qmax, ks = [], [], [], [], [], []
         for m, out in zip(which, self._outputs(g, list(which), derivatives)):
@@ -201,18 +205,14 @@ class DesignProblem:
         kernel's step with its forward sensitivities in CasADi's virtual machine (``_trajectory``): the same
         discretisation as ``member_values``, whose KS aggregates and hard maxima summarise these rows."""
         spec = self._spec(member, True)
-        g = np.asarray(self.space.gains(u), float)
-        names = GAIN_NAMES[self.cfg.controller]
-        dg_du = np.array([g[names.index(n)] for n in self.space.free]) * self.space.log_span
+        g, dg_du = self._gains(u)
         Z = np.array(_trajectory(spec)(g, self._params[member]))
         nz, ns = Z.shape[0] // (1 + len(spec.sens)), len(spec.sens)
         S = np.stack([Z[nz * (1 + j):nz * (2 + j)] for j in range(ns)], axis=1)  # vec(dZ/dg): column j at nz (1 + j)
         par = self.members[member].params
-        s, span = par.stroke, par.Ps - par.Pr
-        sign = np.array([1.0, -1.0, 1.0, -1.0, 1.0, -1.0])[:, None]
-        q = sign * np.array([Z[0] / s, Z[0] / s, (Z[2] - par.Pr) / span, (Z[2] - par.Pr) / span,
-                             (Z[3] - par.Pr) / span, (Z[3] - par.Pr) / span])
-        dq = sign[:, :, None] * np.array([S[0] / s, S[0] / s, S[2] / span, S[2] / span, S[3] / span, S[3] / span])
+        q = np.array(ks_quantities(Z[0], Z[2], Z[3], 0.0, par.stroke, par.Ps, par.Pr)[:6])
+        # the quantities are affine in (y, P1, P2): their derivatives are the same maps without the offset Pr
+        dq = np.array(ks_quantities(S[0], S[2], S[3], 0.0, par.stroke, par.Ps - par.Pr, 0.0)[:6])
         c = q - self._bounds[member][:6, None]
         return c, np.transpose(dq, (0, 2, 1)) * dg_du
 
