@@ -87,7 +87,11 @@ def test_eso_tracking_reports_relative_errors():
     assert out["verdict"] in ("reproduced", "not reproduced")
 
 
-def test_command_bad_input(tmp_path):
+def test_command_bad_input(tmp_path, capsys):
     assert C.main(["--out", str(tmp_path), "--quiet"]) == 2  # no tuned_gains.json there
     assert C.main(["--out", str(tmp_path / "nope"), "--quiet"]) == 2
+    for h in ("-1", "nan", "0.0005", "1e9"):  # 1e9 s: 1e12 samples, refused before any simulation
+        assert C.main(["--out", str(tmp_path), "--horizon", h, "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 6 and "--horizon" in err[2] and "whole number" in err[4] and "samples" in err[5], err
     assert list(tmp_path.iterdir()) == []

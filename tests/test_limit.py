@@ -153,8 +153,10 @@ def test_command_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
     assert limit.main(["--out", str(tmp_path), "--profile", "nope", "--quiet"]) == 2
     assert limit.main(["--out", str(tmp_path / "missing"), "--quiet"]) == 2
     assert limit.main(["--out", str(tmp_path), "--horizon", "0.0005", "--quiet"]) == 2
+    assert limit.main(["--out", str(tmp_path), "--horizon", "1e9", "--quiet"]) == 2  # 1e12 samples: no NLP built
     err = capsys.readouterr().err.strip().splitlines()
-    assert all(line.startswith("limit:") or "error" in line for line in err)
+    assert len(err) == 5 and all(line.startswith("limit:") or "error" in line for line in err)
+    assert "1000000000000 samples" in err[-1]
     assert list(tmp_path.iterdir()) == []
 
 
@@ -216,7 +218,9 @@ def test_every_warm_start_is_solved_and_the_best_verified_one_is_kept_on_any_num
     assert strip(docs[0]) == strip(docs[1])
 
 
-def test_bad_warm_start_name_exits_2_and_writes_nothing(tmp_path, capsys):
-    assert limit.main(["--out", str(tmp_path), "--warm", "pid/tuned", "--quiet"]) == 2
-    assert "--warm" in capsys.readouterr().err
+@pytest.mark.parametrize("warm, word", [("pid/tuned", "--warm"), ("pd/tuned,adrc/tuned,pd/tuned", "given twice")])
+def test_bad_warm_start_name_exits_2_and_writes_nothing(warm, word, tmp_path, capsys):
+    assert limit.main(["--out", str(tmp_path), "--warm", warm, "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and word in err[0], err
     assert list(tmp_path.iterdir()) == []

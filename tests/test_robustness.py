@@ -215,6 +215,9 @@ def test_bad_uncertainty_files_exit_2_nothing_written(tmp_path, capsys, inputs, 
     (["--samples", "0"], "--samples"),
     (["--seed", "-1"], "--seed"),
     (["--horizon", "0.0015"], "whole number"),
+    (["--horizon", "1e9"], "samples"),  # 1e12 samples: refused before any allocation
+    (["--substeps", "100000000"], "--substeps"),
+    (["--samples", "1000000000000"], "--samples"),
     (["--scenario", "nope"], "'nope'"),
     (["--workers", "0"], "--workers"),
 ])

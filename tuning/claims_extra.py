@@ -23,7 +23,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from ehss_sym.cli import debug_enabled
+from ehss_sym.cli import MAX_SAMPLES, _positive_float, check_run_size, debug_enabled
 from ehss_sym.errors import InputError
 from ehss_sym.gains import make_gains
 from ehss_sym.io import OneLineArgumentParser, json_text, run_guarded, write_atomic
@@ -246,7 +246,8 @@ def build_parser() -> OneLineArgumentParser:
     p.add_argument("--inside-tuned", default=None, metavar="FILE",
                    help="tuned_gains.json of the amplitude-0.6 scenario, or a claims_extra.json that holds its "
                         "tuned sets (default: tune it here)")
-    p.add_argument("--horizon", type=float, default=5.0, metavar="SECONDS", help="default 5")
+    p.add_argument("--horizon", type=_positive_float("number of seconds"), default=5.0, metavar="SECONDS",
+                   help="simulated time [s], a whole number of samples (default 5)")
     p.add_argument("--out", default="results", metavar="DIR", help="output directory (default: results/)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     return p
@@ -262,8 +263,7 @@ def main(argv: list[str] | None = None) -> int:
     def body() -> None:
         if not os.path.isdir(args.out):
             raise InputError(f"--out {args.out!r} is not an existing directory")
-        if not (args.horizon > 0):
-            raise InputError(f"--horizon must be > 0 s, got {args.horizon!r}")
+        check_run_size(preset("paper").with_horizon(args.horizon), "cvodes", 1, MAX_SAMPLES, "a claims run")
         t0 = time.perf_counter()
         tuned = read_json(args.tuned or os.path.join(args.out, "tuned_gains.json"))
         inside = read_inside(args.inside_tuned) if args.inside_tuned else tune_inside(log, args.quiet)

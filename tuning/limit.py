@@ -29,7 +29,7 @@ from dataclasses import asdict, replace
 import casadi
 import numpy as np
 
-from ehss_sym.cli import _positive_float, _positive_int, debug_enabled
+from ehss_sym.cli import MAX_TUNING_SAMPLES, _positive_float, _positive_int, check_run_size, debug_enabled
 from ehss_sym.errors import InputError
 from ehss_sym.gains import make_gains
 from ehss_sym.io import OneLineArgumentParser, json_text, run_guarded, write_atomic
@@ -131,6 +131,8 @@ def parse_warm(text: str) -> list[tuple[str, str]]:
         if ctrl not in ("pd", "adrc") or not label:
             raise InputError(f"--warm: {item!r} is not CONTROLLER/LABEL with CONTROLLER pd or adrc "
                              "(e.g. pd/tuned,adrc/tuned_b0)")
+        if (ctrl, label) in out:
+            raise InputError(f"--warm: {item!r} given twice")
         out.append((ctrl, label))
     return out
 
@@ -275,6 +277,7 @@ def main(argv: list[str] | None = None) -> int:
         sc = load_scenario(args.scenario)
         if args.horizon is not None:
             sc = sc.with_horizon(args.horizon)
+        check_run_size(sc, "cvodes", 1, MAX_TUNING_SAMPLES, "an optimal-control run")
         profiles = resolve_profiles(args)
         for m in profiles.values():
             if sc.has_chambers:

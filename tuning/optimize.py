@@ -185,13 +185,17 @@ def prepare(args) -> dict:
     controllers = CONTROLLERS if args.controller == "both" else (args.controller,)
     extra = [n.strip() for n in args.free.split(",") if n.strip()]
     allowed = sorted({n for c in controllers for n in GAIN_NAMES[c]})
-    for n in extra:
+    for k, n in enumerate(extra):
         if n not in allowed:
             raise InputError(f"--free: unknown gain {n!r} (allowed: {', '.join(allowed)})")
+        if n in extra[:k]:
+            raise InputError(f"--free: {n!r} given twice")
     labels = [s.strip() for s in args.sets.split(",") if s.strip()]
-    for s in labels:
+    for k, s in enumerate(labels):
         if s not in SETS:
             raise InputError(f"--sets: unknown gain set {s!r} (allowed: {', '.join(SETS)})")
+        if s in labels[:k]:
+            raise InputError(f"--sets: {s!r} given twice")
     if not labels:
         raise InputError(f"--sets: name at least one gain set (allowed: {', '.join(SETS)})")
     check_run_size(scenario, "rk", args.substeps, MAX_TUNING_SAMPLES, "a tuning run")

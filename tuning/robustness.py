@@ -49,7 +49,7 @@ import numpy as np
 
 from ehss_sym import batch as ebatch
 from ehss_sym import io as eio
-from ehss_sym.cli import _positive_float, _positive_int, debug_enabled
+from ehss_sym.cli import MAX_SAMPLES, _positive_float, _positive_int, check_run_size, debug_enabled, int_in, substeps_type
 from ehss_sym.controllers import MODES
 from ehss_sym.errors import InputError
 from ehss_sym.executor import get_executor
@@ -66,6 +66,10 @@ from .uncertainty import BUILTIN_SETS, UncertaintySet, draws, load_uncertainty, 
 
 PROG = "robustness"
 DEFAULT_SAMPLES = 1000
+MAX_PLANTS = 1_000_000
+"""Plants drawn at most (``--samples``): every (gain set, plant) run is kept as a ``RunRecord`` and a row of
+``robustness_runs.csv``, so 10^6 plants with the default run's seven gain sets is 7e6 of each. Larger
+sweeps go through the batch API in blocks (``docs/SWEEPS.md``)."""
 DEFAULT_SET = "practical"
 DEFAULT_SUBSTEPS = 8
 """RK4 steps per sample when the gains file does not say (the tuner's ``TUNING_SUBSTEPS``)."""
@@ -225,12 +229,12 @@ def build_parser() -> eio.OneLineArgumentParser:
                         "(default: the gains file's settings.scenario, else paper)")
     p.add_argument("--set", dest="overrides", default="", metavar="NAME=VALUE[,...]",
                    help="override plant parameters or scenario fields of the nominal scenario by SPEC name")
-    p.add_argument("--samples", type=_positive_int, default=DEFAULT_SAMPLES, metavar="N",
-                   help=f"plants drawn (default {DEFAULT_SAMPLES})")
+    p.add_argument("--samples", type=int_in(1, MAX_PLANTS), default=DEFAULT_SAMPLES, metavar="N",
+                   help=f"plants drawn (default {DEFAULT_SAMPLES}, at most {MAX_PLANTS})")
     p.add_argument("--seed", type=_nonnegative_int, default=0, help="seed of the draws (default 0)")
     p.add_argument("--horizon", type=_positive_float("number of seconds"), default=None, metavar="SECONDS",
                    help="simulated time [s], a whole number of samples (default: the scenario's)")
-    p.add_argument("--substeps", type=_positive_int, default=None, metavar="N",
+    p.add_argument("--substeps", type=substeps_type, default=None, metavar="N",
                    help=f"RK4 steps per sample (default: the gains file's, else {DEFAULT_SUBSTEPS})")
     p.add_argument("--out", default="results", metavar="DIR", help="output directory (default: results/)")
     p.add_argument("--workers", type=_positive_int, default=None, metavar="N",
@@ -276,6 +280,7 @@ def prepare(args) -> dict:
         raise InputError(f"--gains {args.gains!r}: settings.substeps must be an integer >= 1, got {substeps!r}")
     for ctrl in {s["controller"] for s in sets}:
         loop_config(scenario, ctrl, mode, "rk", substeps)
+    check_run_size(scenario, "rk", substeps, MAX_SAMPLES, "a Monte Carlo run")
     if not os.path.isdir(args.out):
         raise InputError(f"--out {args.out!r} is not an existing directory")
     if not os.access(args.out, os.W_OK | os.X_OK):

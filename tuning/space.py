@@ -34,6 +34,7 @@ def parse_bounds(text: str | None, controllers) -> dict[str, dict[str, tuple[flo
     if not text:
         return out
     allowed = sorted({n for c in controllers for n in GAIN_NAMES[c]})
+    seen: set[str] = set()
     for item, name, rng in assignments(text):
         if rng is None or name not in allowed:
             raise InputError(f"--bounds: {item!r} is not NAME=LO:HI with NAME one of {', '.join(allowed)}")
@@ -44,6 +45,9 @@ def parse_bounds(text: str | None, controllers) -> dict[str, dict[str, tuple[flo
             lo = hi = float("nan")
         if not sep2 or not (math.isfinite(lo) and math.isfinite(hi)) or not 0 < lo < hi:
             raise InputError(f"--bounds: {item!r} needs finite 0 < LO < HI (the search is in log-gains)")
+        if name in seen:
+            raise InputError(f"--bounds: {name!r} given twice")
+        seen.add(name)
         for c in controllers:
             if name in GAIN_NAMES[c]:
                 out[c][name] = (lo, hi)
