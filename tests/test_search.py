@@ -257,3 +257,58 @@ def test_path_certificate_gives_each_sample_its_multiplier_as_solved_by_hand():
     assert not off["below_tolerance"]
     assert off["optimality"] == pytest.approx(0.005 / 1.005**2, rel=1e-6)
     assert off["gap"] == pytest.approx(0.005 / 1.005**2, rel=1e-6)
+
+
+class CirclePeakProblem:
+    """J = 100 + 50 |u - a|^2, a = (0.9, 0.9), with one path quantity (y_max) over 9 samples that peaks at
+    sample 4: c_k = w_k |u|^2 / R^2 - 1, w = 1 - 0.02 (k - 4)^2, R = 0.8 (c_k + BACKOFF <= 0 solved). Only
+    the peak binds: the optimum is a's projection onto the circle |u| = rho = R sqrt(1 - BACKOFF), i.e.
+    u* = rho (1, 1) / sqrt(2), J* = 100 + 50 |u* - a|^2, multiplier 100 (|a| - rho) R^2 / (2 rho). The
+    constraint is curved, so a first-order step along it leaves it at any length (the case of the tuned
+    loops' stroke and pressure peaks)."""
+
+    a, R = np.array([0.9, 0.9]), 0.8
+    w = 1 - 0.02 * (np.arange(9) - 4.0) ** 2
+    space = _Space(2, ("a", "b"))
+    active_rows = np.arange(6)
+
+    class cfg:
+        Ts = 1e-3
+
+    def member_values(self, u, which=None, derivatives=True):
+        u = np.asarray(u, float)
+        J = 100 + 50 * np.sum((u - self.a) ** 2)
+        c = np.full((1, 6), -1.0)
+        c[0, 0] = np.max(self.w) * (u @ u) / self.R ** 2 - 1
+        dc = np.zeros((1, 6, 2))
+        dc[0, 0] = 2 * u / self.R ** 2
+        return Values(np.array([J]), np.array([100 * (u - self.a)]), c, dc, np.zeros((1, 8)), np.zeros((1, 8)))
+
+    def path_values(self, u, member=0):
+        u = np.asarray(u, float)
+        c = np.full((6, 9), -1.0)
+        c[0] = self.w * (u @ u) / self.R ** 2 - 1
+        dc = np.zeros((6, 9, 2))
+        dc[0] = self.w[:, None] * 2 * u[None, :] / self.R ** 2
+        return c, dc
+
+
+def test_path_sqp_reaches_the_projection_onto_a_curved_peak_and_certifies_it():
+    from tuning.local import PATH_SQP_ITER, path_certificate, path_sqp
+
+    p = CirclePeakProblem()
+    rho = p.R * np.sqrt(1 - BACKOFF)
+    u_star = rho * np.ones(2) / np.sqrt(2)
+    start = 0.6 * np.array([1.0, 0.2]) / np.linalg.norm([1.0, 0.2])  # feasible, away from the optimum
+    r = path_sqp(p, start, max_iter=PATH_SQP_ITER, tolerance=KKT_TOL / 4)
+    assert r.reason == "converged" and r.optimality <= KKT_TOL / 4
+    np.testing.assert_allclose(r.u, u_star, atol=2e-4)
+    assert r.J == pytest.approx(100 + 50 * np.sum((u_star - p.a) ** 2), rel=1e-6)
+    cert = path_certificate(p, r.u)
+    assert cert["below_tolerance"] and cert["feasibility"] <= 1e-6
+    lam = 100 * (np.linalg.norm(p.a) - rho) * p.R ** 2 / (2 * rho)
+    (peak,) = [m for m in cert["multipliers"] if m["t_s"] == pytest.approx(5e-3)]
+    assert peak["multiplier"] == pytest.approx(lam, rel=1e-2)
+    # a point off the optimum along the circle is not certified
+    off = path_certificate(p, rho * np.array([np.cos(0.7), np.sin(0.7)]))
+    assert not off["below_tolerance"]

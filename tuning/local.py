@@ -322,30 +322,50 @@ def path_certificate(problem: DesignProblem, u, member: int = 0, tolerance: floa
     u = np.asarray(u, float)
     v = problem.member_values(u, [member])
     c, dc = problem.path_values(u, member)
-    if not (v.finite and np.all(np.isfinite(c)) and np.all(np.isfinite(dc))):
-        return {"optimality": None, "tolerance": tolerance, "below_tolerance": False, "window": PATH_WINDOW}
-    c = c + BACKOFF
+    return _path_kkt(problem, u, v, c, dc, tolerance)
+
+
+def _path_lp(problem: DesignProblem, u, v: Values, c, dc):
+    """``kkt_residual``'s LP over the path samples within ``PATH_WINDOW`` of their bounds, the aggregate rows
+    without a path form (a current limit) and the box: (residual, lambda, rows, slack, scale), each row
+    (quantity, sample) for a sample, (quantity, None) for an aggregate, (bound name, None) for the box."""
+    cb = c + BACKOFF
     n = problem.space.n
-    cols, slack, labels = [], [], []
-    for r, k in zip(*np.nonzero(c > -PATH_WINDOW)):
+    cols, slack, rows = [], [], []
+    for r, k in zip(*np.nonzero(cb > -PATH_WINDOW)):
         cols.append(dc[r, k])
-        slack.append(max(0.0, -float(c[r, k])))
-        labels.append((QUANTITIES[r], float((k + 1) * problem.cfg.Ts)))
+        slack.append(max(0.0, -float(cb[r, k])))
+        rows.append((int(r), int(k)))
     for j, q in enumerate(problem.active_rows):
         if q >= 6:  # the current: no sample-by-sample form, its aggregate row
             cols.append(v.dc[0, j])
             slack.append(abs(float(v.c[0, j]) + BACKOFF))
-            labels.append((QUANTITIES[q], None))
-    n_path = len(cols)
+            rows.append((int(q), None))
     box = _box_columns(u, problem.space.free, n)
-    cols, slack, labels = cols + box[0], slack + box[1], labels + [(name, None) for name in box[2]]
+    cols, slack, rows = cols + box[0], slack + box[1], rows + [(name, None) for name in box[2]]
     scale = max(1.0, abs(float(v.J[0])))
     opt, lam = kkt_residual(v.dJ[0], np.array(cols).T, np.array(slack), np.full(n, scale), scale)
+    return opt, lam, rows, np.array(slack), scale
+
+
+def _path_kkt(problem: DesignProblem, u, v: Values, c, dc, tolerance: float) -> dict:
+    """``path_certificate`` from one member's values ``v`` and path rows (c, dc) at u."""
+    if not (v.finite and np.all(np.isfinite(c)) and np.all(np.isfinite(dc))):
+        return {"optimality": None, "tolerance": tolerance, "below_tolerance": False, "window": PATH_WINDOW}
+    opt, lam, rows, slack, scale = _path_lp(problem, u, v, c, dc)
     top = sorted(np.flatnonzero(lam > 0), key=lambda i: -lam[i])[:8]
-    below = bool(opt <= tolerance and np.max(c) <= FEAS_TOL)
-    return {"optimality": opt, "tolerance": tolerance, "below_tolerance": below,
-            "window": PATH_WINDOW, "path_constraints": n_path, "gap": float(np.dot(lam, slack)) / scale,
-            "multipliers": [{"constraint": labels[i][0], "t_s": labels[i][1], "multiplier": float(lam[i]),
+    feas = max([float(np.max(c)) + BACKOFF] + [float(v.c[0, j]) + BACKOFF for j, q in enumerate(problem.active_rows)
+                                                if q >= 6])
+
+    def label(row):
+        what, k = row
+        return (QUANTITIES[what] if isinstance(what, int) else what), (None if k is None else float((k + 1) * problem.cfg.Ts))
+
+    return {"optimality": opt, "tolerance": tolerance, "below_tolerance": bool(opt <= tolerance and feas <= FEAS_TOL),
+            "feasibility": feas, "window": PATH_WINDOW,
+            "path_constraints": sum(1 for what, _ in rows if isinstance(what, int)),
+            "gap": float(np.dot(lam, slack)) / scale,
+            "multipliers": [{"constraint": label(rows[i])[0], "t_s": label(rows[i])[1], "multiplier": float(lam[i]),
                              "slack": float(slack[i])} for i in top]}
 
 
@@ -431,3 +451,144 @@ def certificate(problem: DesignProblem, u, members=(0,), iterations: int = 0, tr
     else:
         reason = "converged"
     return Certificate(reason == "converged", opt, tolerance, feas, active, method, iterations, reason)
+
+
+PATH_SUBSTEPS = 16
+"""RK4 steps per sample of ``path_sqp``'s working problem. From the committed ADRC ``tuned`` answer of the
+paper scenario (102.7235 mm, per-sample KKT 1.2e-3) the method (then with H = sigma I) on the tuner's 8
+steps stalled at 102.7192 mm (1.2e-3: trial steps of 1e-10 left the domain, the cliff of RK4 x8 next to
+the answer), on 16 it converged in 34 iterations (27 s) to 102.5773 mm, on 32 in about 30 (40 s) to the
+same point. The point it reaches is certified on the tuner's 8 steps as well (``path_certificate``:
+2.3e-5 there), so 16 steps are needed to get there, not to certify it."""
+PATH_SQP_ITER = 80
+"""Iterations of ``path_sqp`` at most (and never more than the answer's ``--max-iter`` leaves). ADRC ``tuned``
+needs 46 .. 63 from the starts measured (``path_sqp``); ``tuned_b0`` is not certified in 100 (95.92 ->
+95.63 mm, KKT 1.4e-3, 78 s on RK4 x16), so the cap bounds what an answer that does not settle costs."""
+PEAK_WINDOW = 2e-3
+"""Local maxima in time of a path quantity within this of its bound (normalised) are linearised by
+``path_sqp``, each with its two neighbouring samples: the maximum of a peak moves between samples as the
+gains change, and without the neighbours SLSQP and this method both stall there."""
+
+
+@dataclass
+class PathSQP:
+    """``path_sqp``'s answer: the point, its surrogate J [mm], iterations, and how it ended."""
+
+    u: np.ndarray
+    J: float
+    iterations: int
+    optimality: float
+    """Per-sample KKT residual on the working problem (``path_certificate``'s measure)."""
+    reason: str
+
+
+def _peak_rows(c: np.ndarray) -> list[tuple[int, int]]:
+    """(quantity, sample) of the local maxima of c within ``PEAK_WINDOW`` of 0, with their neighbours."""
+    pad = np.pad(c, ((0, 0), (1, 1)), constant_values=-np.inf)
+    peak = (pad[:, 1:-1] >= pad[:, :-2]) & (pad[:, 1:-1] >= pad[:, 2:]) & (c > -PEAK_WINDOW)
+    N = c.shape[1]
+    return sorted({(r, j) for r, k in zip(*np.nonzero(peak)) for j in (k - 1, k, k + 1) if 0 <= j < N})
+
+
+def _qp_step(grad, H, A, b, lo, hi):
+    """argmin grad.d + d.H.d/2 s.t. A d <= b, lo <= d <= hi (a small dense QP, solved by SLSQP)."""
+    n = len(lo)
+    res = so.minimize(lambda d: grad @ d + 0.5 * d @ H @ d, np.zeros(n), jac=lambda d: grad + H @ d,
+                      method="SLSQP", bounds=list(zip(lo, hi)),
+                      constraints=[{"type": "ineq", "fun": lambda d: b - A @ d, "jac": lambda d: -A}],
+                      options={"ftol": 1e-16, "maxiter": 200})
+    return np.clip(np.asarray(res.x, float), lo, hi)
+
+
+def _bfgs_update(H, s, y):
+    """Powell's damped BFGS update of H with the step s and the change y of the Lagrangian's gradient
+    (stays positive definite when s.y <= 0)."""
+    Hs = H @ s
+    sHs = float(s @ Hs)
+    if sHs <= 0:
+        return H
+    theta = 1.0 if s @ y >= 0.2 * sHs else 0.8 * sHs / (sHs - s @ y)
+    r = theta * y + (1 - theta) * Hs
+    return H - np.outer(Hs, Hs) / sHs + np.outer(r, r) / float(s @ r)
+
+
+def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_SQP_ITER,
+             tolerance: float = KKT_TOL / 4) -> PathSQP:
+    """Minimise J of one member subject to the hard path constraints c_k + BACKOFF <= 0 at every sample.
+
+    Sequential QP: at u the peaks of the path quantities near their bounds (``_peak_rows``; with a
+    current limit also its aggregate row) are linearised and the step d solves
+    min grad J.d + d.(H + mu I).d/2 subject to them, inside the unit box. H is a damped BFGS model of the
+    Lagrangian's Hessian, its multipliers those of ``path_certificate``'s LP at each new point; mu grows
+    fourfold on a rejected step and falls fourfold on a taken one. If u + d leaves a linearised constraint
+    (their curvature along the step), a second-order correction, the least-norm d2 that puts the same
+    linearisation back at the values of u + d, follows: without it a step along the curved stroke and
+    pressure peaks is rejected at any length (SLSQP on the same per-sample rows stops with 'Positive
+    directional derivative for linesearch' in any trust box). A trial point is taken if it is finite,
+    every sample of every quantity meets c_k + BACKOFF <= FEAS_TOL and J falls. Ends ``converged`` when
+    the per-sample KKT residual falls below ``tolerance``, ``stalled`` when the damping passes 1e12, else
+    ``iteration limit``.
+
+    Measured on the paper scenario's ADRC ``tuned`` answer (102.7233 mm, per-sample KKT 1.2e-3) on RK4 x16:
+    46 iterations to 102.5776 mm, KKT 1.3e-5 (36 s); from starts 1e-9 .. 1e-6 away 46 .. 63 iterations, all
+    to 102.5772 .. 102.5776 mm. With H = sigma I instead of BFGS the same start took 32 iterations but one
+    1e-7 away crawled (102.6055 mm, KKT 8e-4 after 60)."""
+    u = np.clip(np.asarray(u0, float), 0.0, 1.0)
+    n = len(u)
+    rows6 = [j for j, q in enumerate(problem.active_rows) if q >= 6]
+
+    def evaluate(x):
+        v = problem.member_values(x, [member])
+        c, dc = problem.path_values(x, member)
+        return v, c, dc
+
+    def linear(v, c, dc, sel):
+        A = [dc[r, k] for r, k in sel] + [v.dc[0, j] for j in rows6]
+        b = [c[r, k] + BACKOFF for r, k in sel] + [v.c[0, j] + BACKOFF for j in rows6]
+        return np.array(A).reshape(-1, n), np.array(b)
+
+    def worst(v, c):
+        return max(float(np.max(c)), float(np.max(v.c[0, rows6])) if rows6 else -np.inf) + BACKOFF
+
+    v, c, dc = evaluate(u)
+    kkt, lam = _path_multipliers(problem, u, v, c, dc)
+    if not np.isfinite(kkt) or worst(v, c) > FEAS_TOL:
+        return PathSQP(u, float(v.J[0]), 0, kkt, "infeasible start")
+    H, mu, it = 1e4 * np.eye(n), 0.0, 0
+    while it < max_iter:
+        if kkt <= tolerance:
+            return PathSQP(u, float(v.J[0]), it, kkt, "converged")
+        if mu > 1e12:
+            return PathSQP(u, float(v.J[0]), it, kkt, "stalled")
+        it += 1
+        sel = _peak_rows(c)
+        A, b = linear(v, c, dc, sel)
+        lo, hi = -u, 1.0 - u
+        d = _qp_step(v.dJ[0], H + mu * np.eye(n), A, 1e-7 - b, lo, hi)
+        x = u + d
+        vx, cx, dcx = evaluate(x)
+        if vx.finite and worst(vx, cx) > 2e-7:  # second-order correction onto the same linearisation
+            _, bx = linear(vx, cx, dcx, sel)
+            d2 = _qp_step(np.zeros(n), np.eye(n), A, 1e-7 - bx, lo - d, hi - d)
+            x = np.clip(x + d2, 0.0, 1.0)
+            vx, cx, dcx = evaluate(x)
+        if vx.finite and np.all(np.isfinite(cx)) and worst(vx, cx) <= FEAS_TOL and vx.J[0] < v.J[0]:
+            kkt, lam = _path_multipliers(problem, x, vx, cx, dcx)
+
+            def grad_l(vv, dd):
+                return vv.dJ[0] + sum(m * dd[r, k] for (r, k), m in lam.items())
+
+            H = _bfgs_update(H, x - u, grad_l(vx, dcx) - grad_l(v, dc))
+            u, v, c, dc = x, vx, cx, dcx
+            mu = mu / 4 if mu > 1e-6 else 0.0
+        else:
+            mu = max(4 * mu, 1e-2 * float(np.trace(H)) / n)
+    return PathSQP(u, float(v.J[0]), it, kkt, "converged" if kkt <= tolerance else "iteration limit")
+
+
+def _path_multipliers(problem: DesignProblem, u, v: Values, c, dc) -> tuple[float, dict]:
+    """``path_certificate``'s residual at u and its multipliers of the path samples, {(quantity, sample): lambda}."""
+    if not (v.finite and np.all(np.isfinite(c)) and np.all(np.isfinite(dc))):
+        return float("inf"), {}
+    opt, lam, rows, _, _ = _path_lp(problem, u, v, c, dc)
+    return opt, {rows[i]: float(lam[i]) for i in range(len(rows)) if lam[i] > 0 and rows[i][1] is not None}

@@ -27,9 +27,15 @@ def _cert(s):
     c = s.get("certificate")
     if not c:
         return None
-    return f"{'converged' if c['converged'] else 'NOT converged'} (KKT {c['optimality']:.1e} <= {c['tolerance']:.0e})" \
+    return f"converged{per_sample(c)} (KKT {c['optimality']:.1e} <= {c['tolerance']:.0e})" \
         if c["converged"] else ("NOT converged (KKT " + ("n/a" if c["optimality"] is None else f"{c['optimality']:.1e}")
                                 + probe_text(c.get("probe")) + path_text(c.get("path")) + ")")
+
+
+def per_sample(c) -> str:
+    """' on the per-sample path constraints' for an answer certified there (``tuning.tuner._path_polish``: a
+    converged certificate that carries its ``path`` measure), else ''."""
+    return " on the per-sample path constraints" if c.get("converged") and c.get("path") else ""
 
 
 def probe_text(p) -> str:

@@ -2,7 +2,8 @@
 
 ``tune`` runs ``runs`` independent global runs (``tuning.globalsearch``), refines each one's best
 point with the certified local phase (``tuning.local``; two thirds of ``max_iter``, and if no answer
-is certified the best one is polished with the rest, so no answer exceeds ``max_iter``), re-simulates every answer exactly (the
+is certified the best one is polished with the rest and then refined on the hard per-sample path
+constraints (``_path_polish``) within what is left, so no answer exceeds ``max_iter``), re-simulates every answer exactly (the
 ``metrics`` kernel: exact MAE, status, margins) and picks the winner (``_winner``): the lowest exact
 MAE among the answers that are inside the margins and pass the trust checks (the other integrator
 at tight tolerance; a horizon twice as long), replaced by a certified ``converged`` one if that lies
@@ -24,7 +25,7 @@ of the check set does (then the worst case over the check set is the one the sol
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -37,7 +38,7 @@ from ehss_sym.simulation import simulate
 
 from .globalsearch import (PENALTY_MM, SIGMA0, SIGMA0_BY_CONTROLLER, Evaluator, GlobalRun, fitness_of,
                            global_run, violation)
-from .local import Certificate, local_solve
+from .local import KKT_TOL, PATH_SQP_ITER, PATH_SUBSTEPS, Certificate, local_solve, path_certificate, path_sqp
 from .problem import KS_RHO, DesignProblem
 from .space import SearchSpace
 
@@ -302,6 +303,8 @@ def _finish(task: TuneTask, outs, executor, say) -> TuneResult:
                 a.iterations += a0.iterations
                 a.certificate.iterations = a.iterations
                 answers[answers.index(a0)] = a
+    if not robust and answers:
+        _path_polish(task, problem, answers, say)
     best, flags = _winner(task, answers, executor)
     agree = 0
     if best is not None:
@@ -315,6 +318,51 @@ def _finish(task: TuneTask, outs, executor, say) -> TuneResult:
                          f"inside the domain and margins)")
     return TuneResult(label, ctrl, space, margins, best, answers, granted, agree, flags,
                       busy + time.perf_counter() - t0)
+
+
+PATH_METHOD = (f"SQP with second-order correction on the per-sample path constraints (RK4 x{PATH_SUBSTEPS}), "
+               "KKT residual by LP over per-sample multipliers on the tuner's discretisation")
+
+
+def _path_polish(task: TuneTask, problem: DesignProblem, answers: list[Answer], say) -> None:
+    """The best nominal answer inside the margins, if not certified, refined on the hard path constraints.
+
+    ``tuning.local.path_sqp`` runs on RK4 x PATH_SUBSTEPS from it, with what is left of the answer's
+    iteration budget (at most PATH_SQP_ITER); its point is then certified on the tuner's own
+    discretisation by ``path_certificate`` (per-sample multipliers) and replaces the answer if it is
+    inside the margins there and its exact MAE is not higher. The certificate says which problem it
+    certifies (``method``: the hard per-sample constraints, not the KS aggregates)."""
+    inside = sorted((a for a in answers if a.inside), key=lambda a: a.score)
+    if not inside or inside[0].certificate.converged:
+        return
+    a0 = inside[0]
+    left = min(PATH_SQP_ITER, task.max_iter - a0.iterations)  # --max-iter stays a hard limit per answer
+    if left <= 0:
+        return
+    space, cfg, members, margins = task.space, task.cfg, task.members, task.margins
+    fine = DesignProblem(space, replace(cfg, substeps=PATH_SUBSTEPS), members[:1], margins, task.ks_rho,
+                         task.compiled)
+    r = path_sqp(fine, space.unit(a0.gains), max_iter=left)
+    pc = path_certificate(problem, r.u)
+    if pc["optimality"] is None:  # not finite on the tuner's discretisation
+        return
+    gains = space.gains(r.u)
+    maes, inside_now, status, _ = exact_members(cfg, members, gains, margins, task.compiled)
+    say(f"[{task.label} {cfg.controller}] per-sample SQP from run {a0.run + 1}'s answer: {r.iterations} iterations, "
+        f"{r.reason} (KKT {r.optimality:.2e} on RK4 x{PATH_SUBSTEPS}, {pc['optimality']:.2e} on x{cfg.substeps}), "
+        f"exact MAE {_f(maes[0])} mm, {status[0]}")
+    if not (inside_now[0] and maes[0] is not None and maes[0] <= a0.mae_mm):
+        return
+    converged = bool(pc["below_tolerance"])
+    cert = Certificate(converged, pc["optimality"], KKT_TOL, pc["feasibility"],
+                       [m["constraint"] if m["t_s"] is None else f"{m['constraint']} at {m['t_s']:.3f} s"
+                        for m in pc["multipliers"]],
+                       PATH_METHOD, a0.iterations + r.iterations,
+                       "converged" if converged else f"per-sample kkt residual above tolerance ({r.reason})",
+                       path=pc)
+    answers[answers.index(a0)] = Answer(a0.run, gains, cert, maes[0], status[0], True, active_members=[0],
+                                        iterations=a0.iterations + r.iterations,
+                                        ks_gap=problem.ks_gap(problem.member_values(r.u, [0], False)))
 
 
 def _winner(task: TuneTask, answers: list[Answer], executor) -> tuple[Answer | None, list[str]]:

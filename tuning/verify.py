@@ -39,7 +39,7 @@ from ehss_sym.scenario import preset
 from ehss_sym.simulation import simulate
 
 from . import figures, optimize, report_extra
-from .tables import TABLE_FILES, path_text, probe_text
+from .tables import TABLE_FILES, path_text, per_sample, probe_text
 from .bandwidth import adrc_from_bandwidths, bandwidths_of
 from .limits import stroke_bound_closed_form, stroke_bound_samples
 from .robustness import OUTPUT_FILES as ROBUSTNESS_FILES
@@ -295,7 +295,7 @@ def tuning_lines(rows: list[dict]) -> list[str]:
     for r in rows:
         mae = _fmt(r["mae_mm"]) + ("" if r["worst_mae_mm"] is None else f" (worst {_fmt(r['worst_mae_mm'])})")
         if r["converged"]:
-            cert = f"converged, KKT {r['optimality']:.1e} <= {r['tolerance']:.0e}"
+            cert = f"converged{per_sample(r)}, KKT {r['optimality']:.1e} <= {r['tolerance']:.0e}"
         else:
             opt = "n/a" if r["optimality"] is None else f"{r['optimality']:.1e}"
             cert = f"**NOT converged** ({r['termination']}), KKT {opt}" + probe_text(r["probe"]) + path_text(r["path"])
