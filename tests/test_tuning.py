@@ -430,3 +430,48 @@ def test_path_values_are_the_kernels_maxima_sample_by_sample_with_finite_differe
         fd = (up - down) / (2 * h)
         k = np.argmax(c, axis=1)
         np.testing.assert_allclose(dc[np.arange(6), k, j], fd, rtol=1e-4, atol=1e-7)
+
+
+@pytest.mark.parametrize("case", ["taken", "outside", "higher", "certified", "no budget"])
+def test_path_polish_replaces_the_best_uncertified_answer_only_when_its_exact_run_is_better(case, monkeypatch):
+    """``tuner._path_polish`` with stand-ins for the SQP, its certificate and the exact run: the refined point
+    replaces the best answer inside the margins only if that answer is uncertified, budget is left, and the
+    exact run of the point is inside the margins with a MAE no higher; the SQP gets only what --max-iter
+    leaves, and the new certificate is the per-sample one."""
+    from tuning import tuner
+    from tuning.local import PathSQP
+
+    sc = Scenario(horizon=0.01)
+    space = SearchSpace.build("pd", ("Kp", "Kd"), [2.0, 0.06])
+    cfg = loop_config(sc, "pd", "sampled", "rk", 8)
+    task = tuner.TuneTask("tuned", space, cfg, (sc,), DesignMargins(), 2, 0, 10, 100 if case != "no budget" else 10)
+    best, other = _answer(0, 102.7, case == "certified")[0], _answer(1, 104.4, False)[0]
+    best.gains, best.iterations = list(space.gains([0.3, 0.4])), 10
+    seen = {}
+
+    def sqp(problem, u0, member=0, max_iter=0, tolerance=0):
+        seen["budget"], seen["substeps"] = max_iter, problem.cfg.substeps
+        return PathSQP(np.array([0.31, 0.4]), 102.5, 7, 1e-6, "converged")
+
+    pc = {"optimality": 3e-6, "below_tolerance": True, "feasibility": 1e-7,
+          "multipliers": [{"constraint": "y_max", "t_s": 0.005, "multiplier": 2.0, "slack": 0.0}]}
+    mae, inside = {"outside": (102.5, False), "higher": (102.8, True)}.get(case, (102.5, True))
+    monkeypatch.setattr(tuner, "path_sqp", sqp)
+    monkeypatch.setattr(tuner, "path_certificate", lambda problem, u: pc)
+    monkeypatch.setattr(tuner, "exact_members", lambda *a, **k: ([mae], [inside], ["ok"], None))
+    stand_in = type("P", (), {"member_values": lambda self, u, w, d: None, "ks_gap": lambda self, v: 0.0})()
+    answers = [other, best]
+    tuner._path_polish(task, stand_in, answers, lambda msg: None)
+    if case in ("certified", "no budget"):
+        assert answers == [other, best] and not seen
+        return
+    assert seen == {"budget": min(tuner.PATH_SQP_ITER, 100 - 10), "substeps": tuner.PATH_SUBSTEPS}
+    if case != "taken":
+        assert answers == [other, best]
+        return
+    new = answers[1]
+    assert answers[0] is other and new is not best and new.run == 0 and new.mae_mm == 102.5
+    np.testing.assert_allclose(new.gains, space.gains([0.31, 0.4]))
+    assert new.certificate.converged and new.certificate.optimality == 3e-6 and new.certificate.path is pc
+    assert new.certificate.method == tuner.PATH_METHOD and new.iterations == new.certificate.iterations == 17
+    assert new.certificate.active == ["y_max at 0.005 s"]

@@ -20,6 +20,10 @@ bound that hangs on the cut: the second robust ADRC answer of the paper scenario
 7.8e-4 with the cut at 1e-4, 1.7e-4 at 3e-3, 6.8e-5 at 1e-2, because a member constraint 3e-4 from
 its bound carries a multiplier. The LP reads 1.5e-5 there, with the gap summed (stricter than the
 largest term).
+
+``path_sqp`` refines an answer on the hard path constraints sample by sample (the domain itself), and
+``path_certificate`` certifies a point there with one multiplier per sample: the tuner uses both for the
+best nominal answer that the aggregates leave uncertified (``tuning.tuner._path_polish``).
 """
 from __future__ import annotations
 
@@ -314,11 +318,11 @@ def path_certificate(problem: DesignProblem, u, member: int = 0, tolerance: floa
     multipliers mu w_k here with the same stationarity: this residual differs from ``certificate``'s only
     where the samples' own multipliers do better than the aggregate's fixed weights (or pay more slack).
     Recorded for every feasible one-plant answer that is not converged, as evidence of where its residual
-    comes from: on the paper scenario the ADRC ``tuned`` answer reads 1.2e-3 here against 1.8e-2, all of
+    comes from: on the paper scenario the ADRC ``tuned`` KS answer reads 1.2e-3 here against 1.8e-2, all of
     it complementarity (stationarity needs multipliers on stroke samples 5e-5 .. 4e-4 inside the solved bound),
     ``tuned_b0`` 2.1e-2 against 5.9e-2. ``gap`` is the complementarity part (relative), ``multipliers`` the
-    largest ones with their sample time. Not a certificate of the answer: the local phase solved the
-    aggregates."""
+    largest ones with their sample time, ``feasibility`` the largest c_k + BACKOFF. It is the certificate of
+    a point that ``path_sqp`` solved on these constraints (``tuning.tuner._path_polish``), not of a KS answer."""
     u = np.asarray(u, float)
     v = problem.member_values(u, [member])
     c, dc = problem.path_values(u, member)
