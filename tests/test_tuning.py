@@ -449,7 +449,7 @@ def test_path_polish_replaces_the_best_uncertified_answer_only_when_its_exact_ru
     best.gains, best.iterations = list(space.gains([0.3, 0.4])), 10
     seen = {}
 
-    def sqp(problem, u0, member=0, max_iter=0, tolerance=0):
+    def sqp(problem, u0, member=0, max_iter=0, tolerance=0, log=None):
         seen["budget"], seen["substeps"] = max_iter, problem.cfg.substeps
         return PathSQP(np.array([0.31, 0.4]), 102.5, 7, 1e-6, "converged")
 

@@ -517,7 +517,7 @@ def _bfgs_update(H, s, y):
 
 
 def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_SQP_ITER,
-             tolerance: float = KKT_TOL / 4) -> PathSQP:
+             tolerance: float = KKT_TOL / 4, log=None) -> PathSQP:
     """Minimise J of one member subject to the hard path constraints c_k + BACKOFF <= 0 at every sample.
 
     Sequential QP: at u the peaks of the path quantities near their bounds (``_peak_rows``; with a
@@ -531,7 +531,7 @@ def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_S
     directional derivative for linesearch' in any trust box). A trial point is taken if it is finite,
     every sample of every quantity meets c_k + BACKOFF <= FEAS_TOL and J falls. Ends ``converged`` when
     the per-sample KKT residual falls below ``tolerance``, ``stalled`` when the damping passes 1e12, else
-    ``iteration limit``.
+    ``iteration limit``. ``log(iteration, J, residual)`` is called every 10 iterations (progress).
 
     Measured on the paper scenario's ADRC ``tuned`` answer (102.7233 mm, per-sample KKT 1.2e-3) on RK4 x16:
     46 iterations to 102.5776 mm, KKT 1.3e-5 (36 s); from starts 1e-9 .. 1e-6 away 46 .. 63 iterations, all
@@ -565,6 +565,8 @@ def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_S
         if mu > 1e12:
             return PathSQP(u, float(v.J[0]), it, kkt, "stalled")
         it += 1
+        if log is not None and it % 10 == 0:
+            log(it, float(v.J[0]), kkt)
         sel = _peak_rows(c)
         A, b = linear(v, c, dc, sel)
         lo, hi = -u, 1.0 - u

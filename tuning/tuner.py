@@ -342,7 +342,11 @@ def _path_polish(task: TuneTask, problem: DesignProblem, answers: list[Answer], 
     space, cfg, members, margins = task.space, task.cfg, task.members, task.margins
     fine = DesignProblem(space, replace(cfg, substeps=PATH_SUBSTEPS), members[:1], margins, task.ks_rho,
                          task.compiled)
-    r = path_sqp(fine, space.unit(a0.gains), max_iter=left)
+    say(f"[{task.label} {cfg.controller}] per-sample SQP from run {a0.run + 1}'s answer (KS residual "
+        f"{a0.certificate.optimality:.2e}): up to {left} iterations on RK4 x{PATH_SUBSTEPS}")
+    r = path_sqp(fine, space.unit(a0.gains), max_iter=left,
+                 log=lambda it, J, kkt: say(f"[{task.label} {cfg.controller}] per-sample SQP iteration {it}: "
+                                            f"J {J:.4f} mm, KKT {kkt:.2e}"))
     pc = path_certificate(problem, r.u)
     if pc["optimality"] is None:  # not finite on the tuner's discretisation
         return
