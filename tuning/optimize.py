@@ -73,7 +73,7 @@ sqrt has an unbounded derivative, and the stroke end, where a chamber is almost 
 substeps a longer search exploits the RK4 error (the winner then fails the 1e-4 CVODES check); 8
 pass that MAE check but not the pressures everywhere. The nominal winners of the paper scenario come
 within 1.2e-4 of the stroke end, where 8 steps leave RK4's stable range in the emptying chamber: their
-RK4 x8 runs differ from CVODES by 0.20 (PD, P1), 0.25 (ADRC, P2) and 0.34 (ADRC b0 free, P2) of Ps - Pr
+RK4 x8 runs differ from CVODES by 0.20 (PD, P1), 0.25 (ADRC, P2; 0.41 at its per-sample answer) and 0.34 (ADRC b0 free, P2) of Ps - Pr
 at single samples (with 12 steps 6e-3 .. 1e-2, 16 4e-5 .. 3e-4, 32 1e-6 .. 4e-6; ``check.path_deviation``
 of ``tuning.tuner.trust_check`` reports it, and such a winner is flagged). Measured with 16 for the default
 run: the nominal ADRC answers fall to 102.60 mm (b0 = 1) and 94.96 mm (b0 free), neither certified (KKT

@@ -61,7 +61,7 @@ PATH_FLAG = 1e-3
 """A winner whose tuning discretisation's y, P1 or P2 differs from CVODES's by more than this (normalised by the
 stroke or by Ps - Pr, at any sample; ``path_deviation``) is flagged. Not rejected: the trust check's CVODES run
 decides the domain and margins. Measured with 8 RK4 steps per sample: the nominal answers of the paper scenario
-reach 0.20 .. 0.34 of Ps - Pr where the piston comes within 1.2e-4 of the stroke end (8 steps leave RK4's
+reach 0.20 .. 0.41 of Ps - Pr where the piston comes within 1.2e-4 of the stroke end (8 steps leave RK4's
 stable range in the emptying chamber; 32 steps and CVODES agree to 4e-6), the robust sets (5 mm from the stroke
 end) 2e-8 (``tuning.optimize.TUNING_SUBSTEPS``)."""
 
