@@ -218,15 +218,20 @@ def test_global_run_finds_the_known_global_minimum_and_repeats_with_the_seed():
     assert runs[0].seed != runs[1].seed
 
 
-class TwoSampleProblem:
-    """J = u0 + u1 with two path samples of y_max: c_1 = 0.5 - u0, c_2 = 0.5 - u1 (solved as c + BACKOFF <= 0),
-    the aggregate rows far from their bounds; the problem shape ``path_certificate`` reads."""
+class _PathShape:
+    """The problem shape ``path_certificate`` and ``path_sqp`` read: two free gains, the six path rows
+    constrained (no current limit), a 1 ms sample."""
 
     space = _Space(2, ("a", "b"))
     active_rows = np.arange(6)
 
     class cfg:
         Ts = 1e-3
+
+
+class TwoSampleProblem(_PathShape):
+    """J = u0 + u1 with two path samples of y_max: c_1 = 0.5 - u0, c_2 = 0.5 - u1 (solved as c + BACKOFF <= 0),
+    the aggregate rows far from their bounds."""
 
     def member_values(self, u, which=None, derivatives=True):
         u = np.asarray(u, float)
@@ -259,7 +264,7 @@ def test_path_certificate_gives_each_sample_its_multiplier_as_solved_by_hand():
     assert off["gap"] == pytest.approx(0.005 / 1.005**2, rel=1e-6)
 
 
-class CirclePeakProblem:
+class CirclePeakProblem(_PathShape):
     """J = 100 + 50 |u - a|^2, a = (0.9, 0.9), with one path quantity (y_max) over 9 samples that peaks at
     sample 4: c_k = w_k |u|^2 / R^2 - 1, w = 1 - 0.02 (k - 4)^2, R = 0.8 (c_k + BACKOFF <= 0 solved). Only
     the peak binds: the optimum is a's projection onto the circle |u| = rho = R sqrt(1 - BACKOFF), i.e.
@@ -269,11 +274,6 @@ class CirclePeakProblem:
 
     a, R = np.array([0.9, 0.9]), 0.8
     w = 1 - 0.02 * (np.arange(9) - 4.0) ** 2
-    space = _Space(2, ("a", "b"))
-    active_rows = np.arange(6)
-
-    class cfg:
-        Ts = 1e-3
 
     def member_values(self, u, which=None, derivatives=True):
         u = np.asarray(u, float)

@@ -329,10 +329,23 @@ def path_certificate(problem: DesignProblem, u, member: int = 0, tolerance: floa
     return _path_kkt(problem, u, v, c, dc, tolerance)
 
 
+def _current_rows(problem: DesignProblem) -> list[int]:
+    """Indices (into ``active_rows``) of the aggregate rows with no path form: the current, with a limit."""
+    return [j for j, q in enumerate(problem.active_rows) if q >= 6]
+
+
+def _path_worst(problem: DesignProblem, v: Values, c) -> float:
+    """Largest c_k + BACKOFF over the path samples and the current's aggregate row (<= FEAS_TOL: feasible)."""
+    return max([float(np.max(c))] + [float(v.c[0, j]) for j in _current_rows(problem)]) + BACKOFF
+
+
 def _path_lp(problem: DesignProblem, u, v: Values, c, dc):
     """``kkt_residual``'s LP over the path samples within ``PATH_WINDOW`` of their bounds, the aggregate rows
     without a path form (a current limit) and the box: (residual, lambda, rows, slack, scale), each row
-    (quantity, sample) for a sample, (quantity, None) for an aggregate, (bound name, None) for the box."""
+    (quantity, sample) for a sample, (quantity, None) for an aggregate, (bound name, None) for the box;
+    None where the values are not finite."""
+    if not (v.finite and np.all(np.isfinite(c)) and np.all(np.isfinite(dc))):
+        return None
     cb = c + BACKOFF
     n = problem.space.n
     cols, slack, rows = [], [], []
@@ -340,11 +353,10 @@ def _path_lp(problem: DesignProblem, u, v: Values, c, dc):
         cols.append(dc[r, k])
         slack.append(max(0.0, -float(cb[r, k])))
         rows.append((int(r), int(k)))
-    for j, q in enumerate(problem.active_rows):
-        if q >= 6:  # the current: no sample-by-sample form, its aggregate row
-            cols.append(v.dc[0, j])
-            slack.append(abs(float(v.c[0, j]) + BACKOFF))
-            rows.append((int(q), None))
+    for j in _current_rows(problem):  # the current: no sample-by-sample form, its aggregate row
+        cols.append(v.dc[0, j])
+        slack.append(abs(float(v.c[0, j]) + BACKOFF))
+        rows.append((int(problem.active_rows[j]), None))
     box = _box_columns(u, problem.space.free, n)
     cols, slack, rows = cols + box[0], slack + box[1], rows + [(name, None) for name in box[2]]
     scale = max(1.0, abs(float(v.J[0])))
@@ -354,12 +366,12 @@ def _path_lp(problem: DesignProblem, u, v: Values, c, dc):
 
 def _path_kkt(problem: DesignProblem, u, v: Values, c, dc, tolerance: float) -> dict:
     """``path_certificate`` from one member's values ``v`` and path rows (c, dc) at u."""
-    if not (v.finite and np.all(np.isfinite(c)) and np.all(np.isfinite(dc))):
+    lp = _path_lp(problem, u, v, c, dc)
+    if lp is None:
         return {"optimality": None, "tolerance": tolerance, "below_tolerance": False, "window": PATH_WINDOW}
-    opt, lam, rows, slack, scale = _path_lp(problem, u, v, c, dc)
+    opt, lam, rows, slack, scale = lp
     top = sorted(np.flatnonzero(lam > 0), key=lambda i: -lam[i])[:8]
-    feas = max([float(np.max(c)) + BACKOFF] + [float(v.c[0, j]) + BACKOFF for j, q in enumerate(problem.active_rows)
-                                                if q >= 6])
+    feas = _path_worst(problem, v, c)
 
     def label(row):
         what, k = row
@@ -539,7 +551,7 @@ def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_S
     1e-7 away crawled (102.6055 mm, KKT 8e-4 after 60)."""
     u = np.clip(np.asarray(u0, float), 0.0, 1.0)
     n = len(u)
-    rows6 = [j for j, q in enumerate(problem.active_rows) if q >= 6]
+    rows6 = _current_rows(problem)
 
     def evaluate(x):
         v = problem.member_values(x, [member])
@@ -551,12 +563,9 @@ def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_S
         b = [c[r, k] + BACKOFF for r, k in sel] + [v.c[0, j] + BACKOFF for j in rows6]
         return np.array(A).reshape(-1, n), np.array(b)
 
-    def worst(v, c):
-        return max(float(np.max(c)), float(np.max(v.c[0, rows6])) if rows6 else -np.inf) + BACKOFF
-
     v, c, dc = evaluate(u)
     kkt, lam = _path_multipliers(problem, u, v, c, dc)
-    if not np.isfinite(kkt) or worst(v, c) > FEAS_TOL:
+    if not np.isfinite(kkt) or _path_worst(problem, v, c) > FEAS_TOL:
         return PathSQP(u, float(v.J[0]), 0, kkt, "infeasible start")
     H, mu, it = 1e4 * np.eye(n), 0.0, 0
     while it < max_iter:
@@ -573,12 +582,12 @@ def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_S
         d = _qp_step(v.dJ[0], H + mu * np.eye(n), A, 1e-7 - b, lo, hi)
         x = u + d
         vx, cx, dcx = evaluate(x)
-        if vx.finite and worst(vx, cx) > 2e-7:  # second-order correction onto the same linearisation
+        if vx.finite and _path_worst(problem, vx, cx) > 2e-7:  # second-order correction onto the same linearisation
             _, bx = linear(vx, cx, dcx, sel)
             d2 = _qp_step(np.zeros(n), np.eye(n), A, 1e-7 - bx, lo - d, hi - d)
             x = np.clip(x + d2, 0.0, 1.0)
             vx, cx, dcx = evaluate(x)
-        if vx.finite and np.all(np.isfinite(cx)) and worst(vx, cx) <= FEAS_TOL and vx.J[0] < v.J[0]:
+        if vx.finite and np.all(np.isfinite(cx)) and _path_worst(problem, vx, cx) <= FEAS_TOL and vx.J[0] < v.J[0]:
             kkt, lam = _path_multipliers(problem, x, vx, cx, dcx)
 
             def grad_l(vv, dd):
@@ -594,7 +603,8 @@ def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_S
 
 def _path_multipliers(problem: DesignProblem, u, v: Values, c, dc) -> tuple[float, dict]:
     """``path_certificate``'s residual at u and its multipliers of the path samples, {(quantity, sample): lambda}."""
-    if not (v.finite and np.all(np.isfinite(c)) and np.all(np.isfinite(dc))):
+    lp = _path_lp(problem, u, v, c, dc)
+    if lp is None:
         return float("inf"), {}
-    opt, lam, rows, _, _ = _path_lp(problem, u, v, c, dc)
+    opt, lam, rows, _, _ = lp
     return opt, {rows[i]: float(lam[i]) for i in range(len(rows)) if lam[i] > 0 and rows[i][1] is not None}
