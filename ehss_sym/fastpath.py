@@ -24,6 +24,8 @@ Kernels (``kind``):
   constraints of ``tuning.objective``), ``ks`` and ``qmax`` (the Kreisselmeier-Steinhauser
   aggregate and the hard maximum of each of the 8 path quantities of ``KS_NAMES``, streamed as
   log-sum-exp with a running max so nothing overflows), ``dJ``, ``dc``, ``dks`` = d/dg[sens].
+  Its shared object also exports ``{label}_path`` (``path_kernel``): the same fold, writing y, P1, P2
+  and their sensitivities after every sample (the per-sample constraints of ``tuning.local.path_sqp``).
 - ``metrics``: Z = (X, sum sqrt(e^2 + eps^2), sum |e|, valid samples, alive, stop reason,
   extremes of y, P1, P2 over the valid samples, max |i|). Output ``stats`` (see ``METRIC_NAMES``):
   what ``ehss_sym.batch`` needs to give MAE and status as ``simulate`` does (R8), with no trajectory.
@@ -843,7 +845,87 @@ CASADI_SYMBOL_EXPORT int {name}(const casadi_real** arg, casadi_real** res, casa
   return {fin_n}(a, r, iw, ws, 0);
 }}
 """)
+    if spec.kind == "objective":
+        lines.append(_path_driver(spec, name, nz, nin, init_c, p_decl, p_arg, sp_in, name_in))
     return "\n".join(lines)
+
+
+PATH_STATES: tuple[int, ...] = (0, 2, 3)
+"""Indices of y, P1 and P2 in the loop state X: the rows of ``path_kernel``'s output."""
+
+
+def path_rows(spec: KernelSpec) -> list[int]:
+    """Rows of Z that ``path_kernel`` returns: ``PATH_STATES`` of X, then of each sensitivity column."""
+    step, _, _ = kernel_functions(spec.structure())
+    nz = step.size1_in(0) // (1 + len(spec.sens))
+    return [r + nz * j for j in range(1 + len(spec.sens)) for r in PATH_STATES]
+
+
+def _path_driver(spec: KernelSpec, name: str, nz: int, nin: int, init_c: str, p_decl: str, p_arg: str,
+                 sp_in: str, name_in: str) -> str:
+    """C of ``{name}_path``: the same fold over the N samples, writing ``path_rows`` of Z after each one
+    (no early exit: the trajectory of ``fold_step.mapaccum``, the virtual machine's ``path_kernel``)."""
+    rows = path_rows(spec)
+    N = spec.cfg.n_samples
+    return f"""
+/* ---- path trajectory of {name}: rows {len(rows)} of Z after each of the {N} samples ---- */
+static const casadi_int {name}_path_rows[{len(rows)}] = {{{', '.join(str(r) for r in rows)}}};
+static const casadi_int {name}_sp_path[3] = {{{len(rows)}, {N}, 1}};
+CASADI_SYMBOL_EXPORT casadi_int {name}_path_n_in(void) {{ return {nin}; }}
+CASADI_SYMBOL_EXPORT casadi_int {name}_path_n_out(void) {{ return 1; }}
+CASADI_SYMBOL_EXPORT const char* {name}_path_name_in(casadi_int i) {{ return {name_in}; }}
+CASADI_SYMBOL_EXPORT const char* {name}_path_name_out(casadi_int i) {{ return i == 0 ? "Z" : 0; }}
+CASADI_SYMBOL_EXPORT const casadi_int* {name}_path_sparsity_in(casadi_int i) {{ return {sp_in}; }}
+CASADI_SYMBOL_EXPORT const casadi_int* {name}_path_sparsity_out(casadi_int i) {{ return i == 0 ? {name}_sp_path : 0; }}
+CASADI_SYMBOL_EXPORT int {name}_path_work(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw, casadi_int* sz_w) {{
+  return {name}_work(sz_arg, sz_res, sz_iw, sz_w);
+}}
+CASADI_SYMBOL_EXPORT int {name}_path(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {{
+  const casadi_real* g = arg[0];
+{p_decl}  const casadi_real** a = arg + {nin};
+  casadi_real** r = res + 1;
+  casadi_real *za = w, *zb = w + {nz}, *tk = w + {2 * nz}, *ws = w + {2 * nz + 2}, *tmp, *out = res[0];
+  casadi_int k, j;
+{init_c}
+  for (k = 0; k < {N}; ++k) {{
+    *tk = (casadi_real)k * {spec.cfg.Ts!r};
+    a[0] = za; a[1] = tk; a[2] = {name}_YD + k; a[3] = g;{p_arg} r[0] = zb;
+    if ({name}_step(a, r, iw, ws, 0)) return 1;
+    tmp = za; za = zb; zb = tmp;
+    if (out) for (j = 0; j < {len(rows)}; ++j) out[k * {len(rows)} + j] = za[{name}_path_rows[j]];
+  }}
+  return 0;
+}}
+"""
+
+
+def path_kernel(spec: KernelSpec, compiled: bool = True) -> ca.Function:
+    """``(g[, p]) -> Z[path_rows, 1..N]``: y, P1, P2 and their sensitivities after every sample, from the
+    objective kernel's own fold (``DesignProblem.path_values``). Compiled: the ``{label}_path`` entry of the
+    kernel's shared object (no compile of its own); else ``fold_step.mapaccum`` in the virtual machine, the
+    same numbers (measured bit for bit on RK4 x16: 0.05 s against 0.40 s for an ADRC run with 8 gains)."""
+    return _path_kernel(spec.structure(), compiled)
+
+
+@lru_cache(maxsize=16)
+def _path_kernel(spec: KernelSpec, compiled: bool) -> ca.Function:
+    if spec.kind != "objective" or spec.substep_tol is not None:
+        raise ValueError(f"path_kernel needs a fixed-step objective kernel, not {spec.label}")
+    compiler = find_compiler() if compiled else None
+    if compiler is not None:
+        try:
+            kernel(spec, True)  # built, verified and loaded once (a damaged cached one is rebuilt there)
+            return ca.external(f"{spec.label}_path", str(build_shared(spec.label, kernel_source(spec), compiler)))
+        except (RuntimeError, OSError) as exc:
+            STATS.fallbacks += 1
+            _say_once(f"path-{spec.label}", f"loading the path trajectory of {spec.label} failed "
+                                            f"({str(exc)[:200]}); using CasADi's virtual machine")
+    step, _, init = kernel_functions(spec)
+    ins = [ca.MX.sym("g", step.size1_in(3))] + ([ca.MX.sym("p", step.size1_in(4))] if spec.param_input else [])
+    Z0 = init(ins[1]) if spec.param_input else ca.DM(init)
+    tk = ca.DM(sample_times(spec.cfg)[:-1]).T
+    Z = step.mapaccum("path", spec.cfg.n_samples)(Z0, tk, ca.DM(reference_samples(spec)).T, *ins)
+    return ca.Function(f"{spec.label}_path", ins, [Z[path_rows(spec), :]], ["g", "p"][:len(ins)], ["Z"])
 
 
 def kernel(spec: KernelSpec, compiled: bool = True) -> ca.Function:

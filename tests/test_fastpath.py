@@ -324,6 +324,37 @@ def test_compiled_param_input_adrc_objective_matches_the_vm():
     assert out["ks"].shape == (8, 1) and out["dks"].shape == (8, 7) and out["qmax"].shape == (8, 1)
 
 
+@pytest.mark.parametrize("controller, g, sens", [("pd", PD_G, (0, 1)), ("adrc", ADRC_G, tuple(range(1, 8)))])
+def test_path_kernel_is_the_closed_loop_trajectory_and_compiled_gives_the_vms_bits(controller, g, sens):
+    """``path_kernel`` (the per-sample rows of ``DesignProblem.path_values``) over 0.1 s on the perturbed plant:
+    its value rows are y, P1, P2 of the plain closed_loop trajectory (no kernel involved) to 1e-12, its
+    sensitivity rows central differences of that trajectory, and the compiled entry of the kernel's shared
+    object gives the virtual machine's bits."""
+    sc = member(0.1).with_horizon(0.1)
+    sp = KernelSpec(sc, loop_config(sc, controller, "sampled", "rk", 4), "objective", sens, param_input=True)
+    p = parameter_vector(sc)
+    vm = np.array(fastpath.path_kernel(sp, compiled=False)(g, p))
+    ns, N = len(sens), sc.n_samples
+    assert vm.shape == (3 * (1 + ns), N)
+
+    def trajectory(gains):
+        X, _ = closed_loop(sp.cfg)(initial_loop_state(sc, sp.cfg), gains, p)
+        return np.array(X)[list(fastpath.PATH_STATES)]
+
+    X = trajectory(g)
+    np.testing.assert_allclose(vm[:3], X, rtol=1e-12, atol=0)
+    for j, k in enumerate(sens):
+        h = 1e-6 * abs(g[k])
+        up, down = (trajectory([gi + s * h * (i == k) for i, gi in enumerate(g)]) for s in (1, -1))
+        fd = (up - down) / (2 * h)
+        scale = np.abs(fd).max(axis=1, keepdims=True)
+        assert np.max(np.abs(vm[3 * (1 + j):3 * (2 + j)] - fd) / scale) <= 1e-5, (controller, k)
+    if HAVE_CC:
+        comp = fastpath.path_kernel(sp)
+        assert comp.class_name() == "External"
+        assert np.array_equal(np.array(comp(g, p)), vm)
+
+
 # ------------------------------------------------------------- substeps chosen per sample (adaptive)
 TUNED_PD = [47.55887950567462, 14.725616478520319]  # rides Ps: needs 8 uniform RK4 steps for 1e-6
 

@@ -18,15 +18,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from functools import cached_property, lru_cache
+from functools import cached_property
 
-import casadi as ca
 import numpy as np
 
 from ehss_sym import lanes
 from ehss_sym.batch import structure_groups
-from ehss_sym.closedloop import LoopConfig, sample_times
-from ehss_sym.fastpath import KernelSpec, kernel, kernel_functions, ks_quantities, reference_samples
+from ehss_sym.closedloop import LoopConfig
+from ehss_sym.fastpath import PATH_STATES, KernelSpec, kernel, ks_quantities, path_kernel
 from ehss_sym.gains import GAIN_NAMES
 from ehss_sym.margins import DesignMargins
 from ehss_sym.plant import parameter_vector
@@ -202,17 +201,16 @@ class DesignProblem:
 
         Rows: the first six ``QUANTITIES`` (y, P1, P2 at t_1..t_N against their bounds, normalised as
         ``c``), each sample its own constraint c_k = q_k - bound <= 0. From the trajectory of the objective
-        kernel's step with its forward sensitivities in CasADi's virtual machine (``_trajectory``): the same
+        kernel's own fold with its forward sensitivities (``ehss_sym.fastpath.path_kernel``): the same
         discretisation as ``member_values``, whose KS aggregates and hard maxima summarise these rows."""
         spec = self._spec(member, True)
         g, dg_du = self._gains(u)
-        Z = np.array(_trajectory(spec)(g, self._params[member]))
-        nz, ns = Z.shape[0] // (1 + len(spec.sens)), len(spec.sens)
-        S = np.stack([Z[nz * (1 + j):nz * (2 + j)] for j in range(ns)], axis=1)  # vec(dZ/dg): column j at nz (1 + j)
+        Z = np.array(path_kernel(spec, self.compiled)(g, self._params[member]))
+        B = Z.reshape(1 + len(spec.sens), len(PATH_STATES), -1)  # (values, then each gain's sensitivity) x (y, P1, P2) x N
         par = self.members[member].params
-        q = np.array(ks_quantities(Z[0], Z[2], Z[3], 0.0, par.stroke, par.Ps, par.Pr)[:6])
+        q = np.array(ks_quantities(B[0, 0], B[0, 1], B[0, 2], 0.0, par.stroke, par.Ps, par.Pr)[:6])
         # the quantities are affine in (y, P1, P2): their derivatives are the same maps without the offset Pr
-        dq = np.array(ks_quantities(S[0], S[2], S[3], 0.0, par.stroke, par.Ps - par.Pr, 0.0)[:6])
+        dq = np.array(ks_quantities(B[1:, 0], B[1:, 1], B[1:, 2], 0.0, par.stroke, par.Ps - par.Pr, 0.0)[:6])
         c = q - self._bounds[member][:6, None]
         return c, np.transpose(dq, (0, 2, 1)) * dg_du
 
@@ -220,17 +218,6 @@ class DesignProblem:
         """Largest KS over-estimate (KS - hard max) over members and constrained quantities."""
         rows = self.active_rows
         return float(np.max(values.ks[:, rows] - values.qmax[:, rows]))
-
-
-@lru_cache(maxsize=16)
-def _trajectory(spec: KernelSpec) -> ca.Function:
-    """``(g, p) -> Z[:, 1..N]``: the objective kernel's loop state, accumulators and sensitivities after
-    every sample (``fold_step.mapaccum`` in the virtual machine; ``DesignProblem.path_values``)."""
-    step, _, init = kernel_functions(spec)
-    g, p = ca.MX.sym("g", step.size1_in(3)), ca.MX.sym("p", step.size1_in(4))
-    tk = ca.DM(sample_times(spec.cfg)[:-1]).T
-    Z = step.mapaccum("path", spec.cfg.n_samples)(init(p), tk, ca.DM(reference_samples(spec)).T, g, p)
-    return ca.Function("path_trajectory", [g, p], [Z], ["g", "p"], ["Z"])
 
 
 def _member_outputs(item) -> list[dict]:
