@@ -58,10 +58,15 @@ DEFAULT_MAX_ITER = {"pd": 200, "adrc": 600}
 """SLSQP iterations per answer, per controller: ADRC's 7-8 log-gains are badly scaled against each other
 and SLSQP's quasi-Newton model needs several hundred iterations there (200 left every ADRC answer at
 its limit, KKT 1e-3 .. 1, on the paper scenario)."""
-DEFAULT_EVALS = {"pd": 600, "adrc": 4000}
-"""CMA-ES budget per independent global run (runs, screening included), per controller."""
-ROBUST_EVALS_FACTOR = 0.5
-"""The robust sets' global phase (nominal plant with the set's margins) gets this share of the budget."""
+DEFAULT_EVALS = {"pd": 600, "adrc": 8000}
+"""CMA-ES budget per independent global run (runs, screening included), per controller. ADRC's global runs
+reach the basin of the best ``tuned`` answer (102.58 mm on the paper scenario) more often with 8000 than with
+4000. Measured, runs within 0.5 % of the winner: 3 / 2 / 1 of 3 on seeds 0 / 1 / 2 with 8000 (every seed's
+winner 102.577 .. 102.578 mm, certified); 1 of 3 on seed 0 with 4000. The global phase is still a lottery
+per run: 6 of these 9 runs found the basin."""
+ROBUST_EVALS_FACTOR = {"pd": 0.5, "adrc": 0.25}
+"""The robust sets' global phase (nominal plant with the set's margins) gets this share of the budget: 300 and
+2000 runs by default, the largest single item of work already (its scenario exchange over 194 plants)."""
 ROBUST_RUNS = 2
 ROBUST_MAX_ITER = 150
 """SLSQP iterations per scenario-exchange round of a robust set (each round re-solves from the last)."""
@@ -127,7 +132,7 @@ def build_parser() -> OneLineArgumentParser:
                    help=f"independent global runs per gain set (default {DEFAULT_RUNS}; robust sets use "
                         f"min(N, {ROBUST_RUNS}))")
     p.add_argument("--evals", type=int_in(1, MAX_EVALS), default=None, metavar="N",
-                   help="simulations per global run (default: PD 600, ADRC 4000)")
+                   help="simulations per global run (default: PD 600, ADRC 8000; robust sets: a half and a quarter of it)")
     p.add_argument("--seed", type=seed_type, default=0,
                    help=f"seed of every randomised part, an integer 0 .. {SEED_MAX} (default 0)")
     p.add_argument("--max-iter", type=max_iter_type, default=None, metavar="N",
@@ -285,7 +290,7 @@ def run(args, prep, log) -> dict:
                     log(f"[{label} {ctrl}] move [{d:g} m, {T:g} s] of set {prep['uncertainty'].name!r} left out: it "
                         f"does not leave {HOLD_MIN:g} s of the {sc.horizon:g} s horizon to stand still")
             runs = min(args.runs, ROBUST_RUNS) if robust else args.runs
-            ev = max(1, int(evals * ROBUST_EVALS_FACTOR)) if robust else evals
+            ev = max(1, int(evals * ROBUST_EVALS_FACTOR[ctrl])) if robust else evals
             max_iter = args.max_iter or (ROBUST_MAX_ITER if robust else DEFAULT_MAX_ITER[ctrl])
             tune_cfg = loop_config(sc, ctrl, args.mode, "rk", args.robust_substeps) if robust else cfg
             log(f"[{label} {ctrl}] tuning {', '.join(space.free)} over {len(members)} plant(s), margins "
