@@ -201,8 +201,13 @@ def accurate_setting(sc, table: dict, repeat: int, out: dict, log) -> tuple[int,
         cand.append((1, loosest))
     out["accurate_settings_meeting_target"] = ok
     out["uniform_substeps_needed"] = first_uniform
-    if not cand:
-        raise RuntimeError(f"no setting meets {ACCURACY:g} on every case (worst: {worst})")
+    if not cand:  # the target is not met: time the most accurate step-doubling setting, and say which case fails
+        tol = min(ADAPTIVE, key=lambda t: worst[setting_name(1, t)])
+        cand.append((1, tol))
+        failing = sorted(name for name, row in table.items() if min(row["rel_diff"].values()) > ACCURACY)
+        out["accuracy_failing_cases"] = failing
+        log(f"no setting meets {ACCURACY:g} on every case (not met on: {', '.join(failing) or 'no single case'}); "
+            f"timing the most accurate one, {setting_name(1, tol)}")
     cost = {}
     for n, tol in cand:
         t = 0.0
@@ -492,7 +497,9 @@ def markdown(res: dict) -> str:
         worst = f.get("accuracy_worst_rel_diff", {})
         lines.append("| **worst** | | | | " + " | ".join(d(worst.get(s)) for s in settings) + " |")
     lines += [
-        "", f"Cheapest setting with worst difference <= {ACCURACY:g}: **{setting}** ("
+        "", (f"Cheapest setting with worst difference <= {ACCURACY:g}: **{setting}** (" if not f.get("accuracy_failing_cases")
+             else f"No setting has worst difference <= {ACCURACY:g} (on {', '.join(f['accuracy_failing_cases'])} none "
+                  f"does); the most accurate, **{setting}**, is timed (")
         + (f"uniform RK4 needs {f['uniform_substeps_needed']} steps per sample"
            if f.get("uniform_substeps_needed") is not None else f"no uniform RK4 setting up to {UNIFORM[-1]} steps "
            "per sample meets it on every case") + "; mean forward time of the candidates, ms: "

@@ -479,7 +479,9 @@ same point. The point it reaches is certified on the tuner's 8 steps as well (``
 PATH_SQP_ITER = 80
 """Iterations of ``path_sqp`` at most (and never more than the answer's ``--max-iter`` leaves). ADRC ``tuned``
 needs 46 .. 63 from the starts measured (``path_sqp``); ``tuned_b0`` is not certified in 100 (95.92 ->
-95.63 mm, KKT 1.4e-3, 78 s on RK4 x16), so the cap bounds what an answer that does not settle costs."""
+95.63 mm, KKT 1.4e-3, 78 s on RK4 x16 when the per-sample rows came from the virtual machine; 300 take 36 s
+with the compiled ``ehss_sym.fastpath.path_kernel`` and end stalled at KKT 1.0e-4, at a point RK4 x8 takes
+out of the domain), so the cap bounds what an answer that does not settle costs."""
 PEAK_WINDOW = 2e-3
 """Local maxima in time of a path quantity within this of its bound (normalised) are linearised by
 ``path_sqp``, each with its two neighbouring samples: the maximum of a peak moves between samples as the
