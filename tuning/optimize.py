@@ -133,7 +133,8 @@ def build_parser() -> OneLineArgumentParser:
                    help=f"independent global runs per gain set (default {DEFAULT_RUNS}; robust sets use "
                         f"min(N, {ROBUST_RUNS}))")
     p.add_argument("--evals", type=int_in(1, MAX_EVALS), default=None, metavar="N",
-                   help="simulations per global run (default: PD 600, ADRC 8000; robust sets: a half and a quarter of it)")
+                   help="simulations per global run (default: PD 600, ADRC 8000; the robust sets get half of "
+                        "it (PD) or a quarter (ADRC))")
     p.add_argument("--seed", type=seed_type, default=0,
                    help=f"seed of every randomised part, an integer 0 .. {SEED_MAX} (default 0)")
     p.add_argument("--max-iter", type=max_iter_type, default=None, metavar="N",

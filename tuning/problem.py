@@ -206,7 +206,8 @@ class DesignProblem:
         spec = self._spec(member, True)
         g, dg_du = self._gains(u)
         Z = np.array(path_kernel(spec, self.compiled)(g, self._params[member]))
-        B = Z.reshape(1 + len(spec.sens), len(PATH_STATES), -1)  # (values, then each gain's sensitivity) x (y, P1, P2) x N
+        # (values, then each gain's sensitivity) x (y, P1, P2) x N
+        B = Z.reshape(1 + len(spec.sens), len(PATH_STATES), -1)
         par = self.members[member].params
         q = np.array(ks_quantities(B[0, 0], B[0, 1], B[0, 2], 0.0, par.stroke, par.Ps, par.Pr)[:6])
         # the quantities are affine in (y, P1, P2): their derivatives are the same maps without the offset Pr
