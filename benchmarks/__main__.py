@@ -498,8 +498,9 @@ def markdown(res: dict) -> str:
         lines.append("| **worst** | | | | " + " | ".join(d(worst.get(s)) for s in settings) + " |")
     lines += [
         "", (f"Cheapest setting with worst difference <= {ACCURACY:g}: **{setting}** ("
-             if not f.get("accuracy_failing_cases") else f"No setting has worst difference <= {ACCURACY:g} (on {', '.join(f['accuracy_failing_cases'])} none "
-                  f"does); the most accurate, **{setting}**, is timed (")
+             if not f.get("accuracy_failing_cases")
+             else f"No setting has worst difference <= {ACCURACY:g} (on "
+                  f"{', '.join(f['accuracy_failing_cases'])} none does); the most accurate, **{setting}**, is timed (")
         + (f"uniform RK4 needs {f['uniform_substeps_needed']} steps per sample"
            if f.get("uniform_substeps_needed") is not None else f"no uniform RK4 setting up to {UNIFORM[-1]} steps "
            "per sample meets it on every case") + "; mean forward time of the candidates, ms: "

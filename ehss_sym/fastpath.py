@@ -903,7 +903,7 @@ def path_kernel(spec: KernelSpec, compiled: bool = True) -> ca.Function:
     """``(g[, p]) -> Z[path_rows, 1..N]``: y, P1, P2 and their sensitivities after every sample, from the
     objective kernel's own fold (``DesignProblem.path_values``). Compiled: the ``{label}_path`` entry of the
     kernel's shared object (no compile of its own); else ``fold_step.mapaccum`` in the virtual machine, the
-    same numbers (measured bit for bit on RK4 x16: 0.05 s against 0.40 s for an ADRC run with 8 gains)."""
+    same numbers (measured bit for bit on RK4 x16: 0.04 s against 0.53 s for an ADRC run with 8 gains)."""
     return _path_kernel(spec.structure(), compiled)
 
 
