@@ -40,6 +40,45 @@ def test_open_loop_row_converges_to_cvodes_with_the_steps():
     assert row["cvodes_1e-10_rel_diff"] < 1e-9
 
 
+@pytest.mark.parametrize("case", ["met", "not met"])
+def test_accurate_setting_is_the_cheapest_meeting_the_target_else_the_most_accurate_and_names_the_case(
+        case, monkeypatch):
+    """A hand-made accuracy table: when some settings meet ``ACCURACY`` on every case, the cheaper of the first
+    uniform and the loosest step-doubling one is chosen; when none does on one case, the most accurate
+    step-doubling setting is timed and that case is named."""
+    import benchmarks.__main__ as B
+
+    names = [B.setting_name(n, None) for n in B.UNIFORM] + [B.setting_name(1, t) for t in B.ADAPTIVE]
+    good = {s: 1e-9 for s in names}
+    good["rk1"] = good["rk2"] = 1e-3  # uniform meets it from 4 steps on
+    hard = {s: 3e-6 for s in names}
+    hard[B.setting_name(1, B.ADAPTIVE[-2])] = 2e-6  # the most accurate one: not the tightest tolerance
+    if case == "met":
+        hard = dict(good, **{B.setting_name(1, B.ADAPTIVE[0]): 5e-6})  # step doubling from the 2nd tolerance on
+    table = {"a": {"rel_diff": good}, "b": {"rel_diff": hard}}
+    cost, called = {(4, None): 2.0, (1, B.ADAPTIVE[1]): 1.0}, []
+
+    def kernel(spec):  # a stand-in kernel that says which setting it is when it runs
+        return lambda **kw: called.append((spec.cfg.substeps, spec.substep_tol))
+
+    def cpu_times(fns, repeat, warmup=1):
+        fns[0]()
+        return [cost.get(called[-1], 1.0)]
+
+    monkeypatch.setattr(B, "kernel", kernel)
+    monkeypatch.setattr(B, "paired_cpu_times", cpu_times)
+    monkeypatch.setattr(B, "GAINS", {"pd": [1.0, 1.0]})
+    out = {}
+    sc = resolve_scenario("paper", 0.01)
+    got = B.accurate_setting(sc, table, 1, out, lambda msg: None)
+    if case == "met":
+        assert got == (1, B.ADAPTIVE[1]) and "accuracy_failing_cases" not in out
+        assert out["uniform_substeps_needed"] == 4
+    else:
+        assert got == (1, B.ADAPTIVE[-2]) and out["accuracy_failing_cases"] == ["b"]
+        assert out["mae_rel_diff_accurate_max"] == 2e-6
+
+
 def _study_stepper(method):
     """The study's step on a 4-state test ODE with known solutions (i held, here a rate):
     x0' = -x0^2 (1/(1+t)), x1' = cos t (sin t), x2' = i x2 (e^{i t}), x3' = L (x3 - cos t) - sin t (cos t), L = -5."""
