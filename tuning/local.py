@@ -473,8 +473,8 @@ PATH_SUBSTEPS = 16
 """RK4 steps per sample of ``path_sqp``'s working problem. From the committed ADRC ``tuned`` answer of the
 paper scenario (102.7235 mm, per-sample KKT 1.2e-3) the method (then with H = sigma I) on the tuner's 8
 steps stalled at 102.7192 mm (1.2e-3: its trial steps were rejected down to 1e-10; RK4 x8 does not
-resolve the emptying chamber next to the answer, ``tuning.tuner.PATH_FLAG``), on 16 it converged in 34 iterations (27 s) to 102.5773 mm, on 32 in about 30 (40 s) to the
-same point. The point it reaches is certified on the tuner's 8 steps as well (``path_certificate``:
+resolve the emptying chamber next to the answer, ``tuning.tuner.PATH_FLAG``), on 16 it converged in 34
+iterations (27 s) to 102.5773 mm, on 32 in about 30 (40 s) to the same point. The point it reaches is certified on the tuner's 8 steps as well (``path_certificate``:
 2.3e-5 there), so 16 steps are needed to get there, not to certify it."""
 PATH_SQP_ITER = 80
 """Iterations of ``path_sqp`` at most (and never more than the answer's ``--max-iter`` leaves). ADRC ``tuned``
