@@ -322,11 +322,49 @@ def test_trust_check_reruns_every_member_with_the_check_loop_and_rejects_a_wrong
     maes = [simulate(m, "pd", {"Kp": 20.0, "Kd": 1.0}, integrator="rk", substeps=8).metrics.mae_mm for m in members]
     cfg2, cfg8 = loop_config(sc, "pd", "sampled", "rk", 2), loop_config(sc, "pd", "sampled", "rk", 8)
     ok = trust_check(cfg2, sc, gains, maes[0], margins, cfg8, members, max(maes))
-    assert ok["members_substeps"] == 8 and ok["members_inside"] and ok["long_substeps"] == 8
+    assert ok["members_substeps"] == 8 and ok["members_inside"] and ok["long_rk_substeps"] == 8
     assert ok["members_worst_mae_mm"] == pytest.approx(max(maes), rel=1e-9)
     assert ok["passed"], ok
     wrong = trust_check(cfg2, sc, gains, maes[0], margins, cfg8, members, 1.01 * max(maes))
     assert wrong["members_rel_diff"] == pytest.approx(1 - 1 / 1.01, rel=1e-6) and not wrong["passed"]
+
+
+def test_trust_check_rejects_a_loop_that_cvodes_takes_out_of_the_domain_after_the_tuning_horizon():
+    """PD Kp 46.42, Kd 1 on a 0.2 s paper run: CVODES keeps it ``ok`` for 0.2 s and its RK4 MAE agrees, but a
+    direct CVODES run over 0.4 s ends ``invalid`` (at 0.27 s); the check must fail on that alone."""
+    from tuning.tuner import trust_check
+
+    sc = Scenario(horizon=0.2)
+    gains = {"Kp": 46.41588833612777, "Kd": 1.0}
+    tight = {"integrator": "cvodes", "rtol": 1e-10, "atol": 1e-10}
+    assert simulate(sc, "pd", gains, **tight).status == "ok"
+    assert simulate(sc.with_horizon(0.4), "pd", gains, **tight).status == "invalid"
+    mae = simulate(sc, "pd", gains, integrator="rk", substeps=8).metrics.mae_mm
+    out = trust_check(loop_config(sc, "pd", "sampled", "rk", 8), sc, list(gains.values()), mae, DesignMargins())
+    assert out["status"] == "ok" and out["inside_margins"] and out["rel_diff"] <= 1e-4
+    assert out["long_horizon_s"] == pytest.approx(0.4) and out["long_status"] == "invalid"
+    assert not out["passed"]
+
+
+@pytest.mark.slow
+def test_trust_check_judges_the_long_horizon_by_cvodes_not_by_an_unresolved_rk4():
+    """ADRC gains from ``--controller adrc --sets tuned --seed 1`` (102.578 mm): over 10 s RK4 x8 blows up
+    (``left_domain``, the chamber pressures after 5 s), RK4 x32 and CVODES keep them ``ok``; the check
+    passes and records the RK4 x8 run."""
+    from tuning.tuner import trust_check
+
+    sc = Scenario()
+    gains = {"b0": 1.0, "k1": 193.36589660384374, "k2": 12.676027665518957, "beta1": 11.542784414070276,
+             "beta2": 20.13480769493219, "beta3": 0.06176386523350655, "Kp": 288398.992397128,
+             "Kd": 2111.1048859659013}
+    long_sc = sc.with_horizon(10.0)
+    assert simulate(long_sc, "adrc", gains, integrator="rk", substeps=8).status == "left_domain"
+    assert simulate(long_sc, "adrc", gains, integrator="rk", substeps=32).status == "ok"
+    mae = simulate(sc, "adrc", gains, integrator="rk", substeps=8).metrics.mae_mm
+    out = trust_check(loop_config(sc, "adrc", "sampled", "rk", 8), sc, list(gains.values()), mae, DesignMargins())
+    assert out["long_status"] == "ok" and out["long_inside_margins"]
+    assert out["long_rk_substeps"] == 8 and out["long_rk_status"] == "left_domain"
+    assert out["passed"], out
 
 
 def test_path_deviation_finds_the_largest_normalised_difference_and_where_it_is():

@@ -62,9 +62,8 @@ DEFAULT_EVALS = {"pd": 600, "adrc": 8000}
 """CMA-ES budget per independent global run (runs, screening included), per controller. ADRC's global runs
 reach the basin of the best ``tuned`` answer (102.58 mm on the paper scenario) more often with 8000 than with
 4000. Measured, runs within 0.5 % of the winner: 3 / 2 / 1 of 3 on seeds 0 / 1 / 2 with 8000; 1 of 3 on
-seed 0 with 4000. Seeds 0 and 2 report 102.577 mm, certified; seed 1's certified 102.578 mm answer leaves the
-domain over twice the horizon, so it reports 102.722 mm, not certified. The global phase is still a lottery
-per run: 6 of these 9 runs found the basin."""
+seed 0 with 4000. All three seeds report a certified answer: 102.577 / 102.578 / 102.577 mm. The global
+phase is still a lottery per run: 6 of these 9 runs found the basin."""
 ROBUST_EVALS_FACTOR = {"pd": 0.5, "adrc": 0.25}
 """The robust sets' global phase (nominal plant with the set's margins) gets this share of the budget: 300 and
 2000 runs by default, the largest single item of work already (its scenario exchange over 194 plants)."""

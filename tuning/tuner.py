@@ -159,11 +159,18 @@ def path_deviation(fine, coarse, params) -> dict | None:
 
 def trust_check(cfg, scenario, gains, mae_mm: float, margins: DesignMargins, check_cfg=None, members=(),
                 worst_mae_mm: float | None = None, compiled: bool = True, executor=None) -> dict:
-    """CVODES at rtol 1e-10 agrees to TRUST_RTOL and stays inside; a LONG_FACTOR horizon stays inside.
-    Also recorded, not tested: ``path_deviation`` of the tuning discretisation (``cfg``) from that CVODES run.
+    """CVODES at rtol 1e-10 agrees to TRUST_RTOL and stays inside, over the tuning horizon and over
+    LONG_FACTOR times it. Also recorded, not tested: ``path_deviation`` of the tuning discretisation
+    (``cfg``) from that CVODES run, and the long horizon on ``check_cfg``'s RK4 (``long_rk_*``).
 
-    ``check_cfg``: the loop the long horizon is run with (default ``cfg``). With ``members`` (a robust
-    answer, tuned with fewer RK4 steps than ``check_cfg``'s) every member is also re-run with
+    The long horizon is judged by CVODES, not by the tuner's RK4: on the paper scenario with
+    ``--controller adrc --sets tuned --seed 1`` the certified 102.578 mm answer ran 10 s on RK4 x8 to
+    ``left_domain`` (P2 19.5 MPa below Pr after 5 s, a numerical blow-up of the stiff chamber pressures),
+    where CVODES, RK4 x16 and x32 all keep it ``ok`` (P2 at least 531 kPa above Pr there), and the tool
+    reported an uncertified answer instead.
+
+    ``check_cfg``: the loop of the long RK4 run and of the members (default ``cfg``). With ``members``
+    (a robust answer, tuned with fewer RK4 steps than ``check_cfg``'s) every member is also re-run with
     ``check_cfg``: all must stay inside the margins and the worst MAE must agree with ``worst_mae_mm``
     to TRUST_RTOL."""
     ctrl = cfg.controller
@@ -174,16 +181,19 @@ def trust_check(cfg, scenario, gains, mae_mm: float, margins: DesignMargins, che
     rel = None if m is None or mae_mm is None else abs(m - mae_mm) / abs(mae_mm)
     inside, excess = _sim_inside(r, margins, scenario.params)
     long_sc = scenario.with_horizon(round(LONG_FACTOR * scenario.horizon * scenario.fs) / scenario.fs)
-    rl = simulate(long_sc, ctrl, g, check_cfg.mode, "rk", substeps=check_cfg.substeps)
-    long_inside, long_excess = _sim_inside(rl, margins, scenario.params)
+    rl = simulate(long_sc, ctrl, g, check_cfg.mode, "cvodes", rtol=1e-10, atol=1e-10)
+    long_inside, _ = _sim_inside(rl, margins, scenario.params)
+    rk = simulate(long_sc, ctrl, g, check_cfg.mode, "rk", substeps=check_cfg.substeps)
     passed = rel is not None and rel <= TRUST_RTOL and inside and long_inside
-    # the long run's first samples are the tuning loop's own run when the two loops agree (bit for bit)
-    rt = rl if check_cfg == cfg else simulate(scenario, ctrl, g, cfg.mode, "rk", substeps=cfg.substeps)
+    # the long RK4 run's first samples are the tuning loop's own run when the two loops agree (bit for bit)
+    rt = rk if check_cfg == cfg else simulate(scenario, ctrl, g, cfg.mode, "rk", substeps=cfg.substeps)
     out = {"integrator": "cvodes rtol=1e-10", "mae_mm": m, "status": r.status, "rel_diff": rel,
            "inside_margins": inside, "worst_excess": excess if np.isfinite(excess) else None,
            "path_substeps": cfg.substeps, "path_deviation": path_deviation(r, rt, scenario.params),
-           "long_horizon_s": long_sc.horizon, "long_substeps": check_cfg.substeps, "long_status": rl.status,
-           "long_inside_margins": long_inside, "long_mae_mm": rl.metrics.mae_mm}
+           "long_horizon_s": long_sc.horizon, "long_status": rl.status,
+           "long_inside_margins": long_inside, "long_mae_mm": rl.metrics.mae_mm,
+           "long_rk_substeps": check_cfg.substeps, "long_rk_status": rk.status,
+           "long_rk_inside_margins": _sim_inside(rk, margins, scenario.params)[0]}
     if len(members) > 1:
         maes, ins, _, _ = exact_members(check_cfg, members, gains, margins, compiled, executor)
         worst = max((x for x in maes if x is not None), default=None)
@@ -316,6 +326,11 @@ def _finish(task: TuneTask, outs, executor, say) -> TuneResult:
                          f"{dev['y_over_stroke']:.2g} of the stroke in y ({dev['worst']} at t = {dev['worst_t_s']:.3f} s): "
                          f"its path constraints there were computed on an unresolved trajectory (CVODES keeps it "
                          f"inside the domain and margins)")
+        check = best.check or {}
+        if check.get("long_inside_margins") and check.get("long_rk_inside_margins") is False:
+            flags.append(f"{label}: over {check['long_horizon_s']:g} s the tuner's RK4 x{check['long_rk_substeps']} "
+                         f"run of the winner ends {check['long_rk_status']} or outside the margins where CVODES "
+                         f"keeps it inside: a defect of that discretisation, not of the gains")
     return TuneResult(label, ctrl, space, margins, best, answers, granted, agree, flags,
                       busy + time.perf_counter() - t0)
 
