@@ -6,7 +6,7 @@
 #       extension: .py
 #       format_name: percent
 #       format_version: '1.3'
-#       jupytext_version: 1.19.7
+#       jupytext_version: 1.19.8
 #   kernelspec:
 #     display_name: Python 3 (ipykernel)
 #     language: python
@@ -107,18 +107,20 @@ fig.tight_layout()
 # Table II is Gao's bandwidth parameterisation (observer w_o = 100 rad/s, controller w_c = 50 rad/s,
 # TD 1000 rad/s). Other members of that family do no better on this plant, e.g. w_o = 300, w_c = 5.
 # The ADRC found by `python -m tuning.optimize` (`results/tuned_gains.json`, b0 = 1 fixed, in
-# general not a family member) stays in the domain. It is simulated here with the integrator it
-# was tuned with (the file's settings): tuned gains ride the domain's bounds, where integrators
-# at different tolerances can disagree by a few Pa about a pressure bound.
+# general not a family member) stays in the domain. It is simulated here with the integrator its
+# numbers come from (the file's settings, and the set's own `substeps` where the tuner refined it on
+# a finer loop): tuned gains ride the domain's bounds, where integrators at different tolerances can
+# disagree by a few Pa about a pressure bound.
 
 # %%
 report = json.loads(TUNED_GAINS.read_text(encoding="utf-8"))
 settings = report["settings"]
 assert settings["scenario"] == "paper" and settings["horizon_s"] >= max(HORIZON, ESO_HORIZON), \
     f"{TUNED_GAINS} is not a tuning of the paper scenario over {HORIZON} s: run `python -m tuning.optimize`"
-tuned = make_gains("adrc", next(s["gains"] for s in report["gain_sets"]
-                                if s["controller"] == "adrc" and s["label"] == "tuned"))
-tuned_integrator = {"integrator": settings["integrator"], "substeps": settings["substeps"] or 4,
+tuned_set = next(s for s in report["gain_sets"] if s["controller"] == "adrc" and s["label"] == "tuned")
+tuned = make_gains("adrc", tuned_set["gains"])
+tuned_integrator = {"integrator": settings["integrator"],
+                    "substeps": tuned_set.get("substeps") or settings["substeps"] or 4,
                     "rtol": settings.get("rtol") or 1e-8}
 family = adrc_from_bandwidths(300.0, 5.0)
 runs = {"Table II": simulate(paper, "adrc"), "w_o = 300, w_c = 5": simulate(paper, "adrc", family),

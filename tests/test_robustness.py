@@ -69,12 +69,12 @@ def drawn_rows():
     return lo + (hi - lo) * np.random.default_rng(SEED).random((N, len(RANGES)))
 
 
-def simulations(controller, gains):
+def simulations(controller, gains, substeps=SUBSTEPS):
     """Direct ``simulate`` runs (rk, the same substeps) on the drawn plants."""
     from ehss_sym.scenario import preset, with_overrides
 
     return [simulate(with_overrides(preset("paper"), {"m": m, "Ps": Ps, "fb_amplitude": fb}), controller, gains,
-                     integrator="rk", substeps=SUBSTEPS, horizon=HORIZON) for m, Ps, fb in drawn_rows()]
+                     integrator="rk", substeps=substeps, horizon=HORIZON) for m, Ps, fb in drawn_rows()]
 
 
 def truth(controller, gains, pressure_margin=PRESSURE_MARGIN, stroke_margin_mm=STROKE_MARGIN_MM,
@@ -134,6 +134,26 @@ def test_counts_match_direct_simulations(tmp_path, inputs, margins):
     if margins == "current":
         i_max = [float(r["i_absmax_a"]) for r in rows if r["label"] == "b"]
         assert min(i_max) < CURRENT_LIMIT < max(i_max)
+
+
+def test_a_set_tuned_on_a_finer_loop_is_run_on_it(tmp_path, inputs):
+    """A gain set carrying ``substeps`` 32 (tuning.optimize's per-sample answers) is run with 32 RK4 steps per
+    sample, the others with the file's 8: its MAEs are direct ``simulate`` runs with 32, not with 8."""
+    gains, uset = inputs
+    fine = {"controller": "pd", "label": "fine", "gains": dict(GAIN_SETS[2]["gains"]), "substeps": 32}
+    path = tmp_path / "fine.json"
+    path.write_text(json.dumps({"settings": {"scenario": "paper", "mode": "sampled", "substeps": SUBSTEPS},
+                                "gain_sets": GAIN_SETS[:2] + [fine]}))
+    assert run(tmp_path / "out", str(path), uset, "--workers", 1) == 0
+    report = json.loads((tmp_path / "out" / "robustness.json").read_text())
+    assert [e["substeps"] for e in report["gain_sets"]] == [SUBSTEPS, SUBSTEPS, 32]
+    with open(tmp_path / "out" / "robustness_runs.csv", newline="") as fh:
+        mine = [float(r["mae_mm"]) for r in csv.DictReader(fh) if r["label"] == "fine"]
+    x32 = [r.metrics.mae_mm for r in simulations("pd", fine["gains"], 32)]
+    x8 = [r.metrics.mae_mm for r in simulations("pd", fine["gains"], SUBSTEPS)]
+    np.testing.assert_allclose(mine, x32, rtol=1e-10)
+    assert max(abs(a / b - 1) for a, b in zip(mine, x8)) > 1e-8  # the two loops are told apart (1e-7 here)
+    assert "pd fine with 32" in (tmp_path / "out" / "robustness.md").read_text()
 
 
 def test_worst_sample_is_the_largest_mae_or_a_failure(tmp_path, inputs):
@@ -238,6 +258,7 @@ def test_bad_options_exit_2_nothing_written(tmp_path, capsys, inputs, argv, frag
     ('{"gain_sets": [{"controller": "pid", "label": "x", "gains": {}}]}', "'pid'"),
     ('{"gain_sets": [{"controller": "pd", "label": "x", "gains": {"Kq": 1}}]}', "'Kq'"),
     ('{"gain_sets": [{"controller": "pd", "label": "x", "gains": {"Kp": -1}}]}', "'Kp'"),
+    ('{"gain_sets": [{"controller": "pd", "label": "x", "gains": {"Kp": 1}, "substeps": 0}]}', "substeps"),
 ])
 def test_bad_gains_file_exit_2(tmp_path, capsys, content, fragment):
     path = tmp_path / "g.json"

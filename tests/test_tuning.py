@@ -470,12 +470,13 @@ def test_path_values_are_the_kernels_maxima_sample_by_sample_with_finite_differe
         np.testing.assert_allclose(dc[np.arange(6), k, j], fd, rtol=1e-4, atol=1e-7)
 
 
-@pytest.mark.parametrize("case", ["taken", "outside", "higher", "certified", "no budget"])
+@pytest.mark.parametrize("case", ["taken", "outside", "higher", "certified", "no budget", "first infeasible"])
 def test_path_polish_replaces_the_best_uncertified_answer_only_when_its_exact_run_is_better(case, monkeypatch):
     """``tuner._path_polish`` with stand-ins for the SQP, its certificate and the exact run: the refined point
     replaces the best answer inside the margins only if that answer is uncertified, budget is left, and the
-    exact run of the point is inside the margins with a MAE no higher; the SQP gets only what --max-iter
-    leaves, and the new certificate is the per-sample one."""
+    exact run of the point (on the SQP's own RK4 x PATH_SUBSTEPS, recorded as the answer's ``substeps``) is
+    inside the margins with a MAE no higher; the SQP gets only what --max-iter leaves, and the new certificate
+    is the per-sample one. A best answer that is infeasible on the finer loop is passed over for the next."""
     from tuning import tuner
     from tuning.local import PathSQP
 
@@ -485,30 +486,46 @@ def test_path_polish_replaces_the_best_uncertified_answer_only_when_its_exact_ru
     task = tuner.TuneTask("tuned", space, cfg, (sc,), DesignMargins(), 2, 0, 10, 100 if case != "no budget" else 10)
     best, other = _answer(0, 102.7, case == "certified")[0], _answer(1, 104.4, False)[0]
     best.gains, best.iterations = list(space.gains([0.3, 0.4])), 10
-    seen = {}
+    other.gains, other.iterations = list(space.gains([0.5, 0.4])), 30
+    seen, starts = {}, []
 
     def sqp(problem, u0, member=0, max_iter=0, tolerance=0, log=None):
+        starts.append(np.round(u0, 12).tolist())
         seen["budget"], seen["substeps"] = max_iter, problem.cfg.substeps
+        if case == "first infeasible" and len(starts) == 1:
+            return PathSQP(np.asarray(u0), 102.7, 0, 1e-2, "infeasible start")
         return PathSQP(np.array([0.31, 0.4]), 102.5, 7, 1e-6, "converged")
 
     pc = {"optimality": 3e-6, "below_tolerance": True, "feasibility": 1e-7,
           "multipliers": [{"constraint": "y_max", "t_s": 0.005, "multiplier": 2.0, "slack": 0.0}]}
-    mae, inside = {"outside": (102.5, False), "higher": (102.8, True)}.get(case, (102.5, True))
+    mae, inside = {"outside": (102.5, False), "higher": (105.0, True)}.get(case, (102.5, True))
+    exact_loops = []
+
+    def exact(cfg_, *a, **k):
+        exact_loops.append(cfg_.substeps)
+        return [mae], [inside], ["ok"], None
+
     monkeypatch.setattr(tuner, "path_sqp", sqp)
     monkeypatch.setattr(tuner, "path_certificate", lambda problem, u: pc)
-    monkeypatch.setattr(tuner, "exact_members", lambda *a, **k: ([mae], [inside], ["ok"], None))
-    stand_in = type("P", (), {"member_values": lambda self, u, w, d: None, "ks_gap": lambda self, v: 0.0})()
+    monkeypatch.setattr(tuner, "exact_members", exact)
     answers = [other, best]
-    tuner._path_polish(task, stand_in, answers, lambda msg: None)
+    tuner._path_polish(task, answers, lambda msg: None)
     if case in ("certified", "no budget"):
         assert answers == [other, best] and not seen
         return
-    assert seen == {"budget": min(tuner.PATH_SQP_ITER, 100 - 10), "substeps": tuner.PATH_SUBSTEPS}
+    assert exact_loops == [tuner.PATH_SUBSTEPS] and seen["substeps"] == tuner.PATH_SUBSTEPS
+    if case == "first infeasible":  # the next answer, with its own budget
+        assert starts == [[0.3, 0.4], [0.5, 0.4]] and seen["budget"] == min(tuner.PATH_SQP_ITER, 100 - 30)
+        assert answers[1] is best and answers[0] is not other and answers[0].run == 1
+        assert answers[0].iterations == 37 and answers[0].substeps == tuner.PATH_SUBSTEPS
+        return
+    assert starts == [[0.3, 0.4]] and seen["budget"] == min(tuner.PATH_SQP_ITER, 100 - 10)
     if case != "taken":
         assert answers == [other, best]
         return
     new = answers[1]
     assert answers[0] is other and new is not best and new.run == 0 and new.mae_mm == 102.5
+    assert new.substeps == tuner.PATH_SUBSTEPS and new.as_dict("pd")["substeps"] == tuner.PATH_SUBSTEPS
     np.testing.assert_allclose(new.gains, space.gains([0.31, 0.4]))
     assert new.certificate.converged and new.certificate.optimality == 3e-6 and new.certificate.path is pc
     assert new.certificate.method == tuner.PATH_METHOD and new.iterations == new.certificate.iterations == 17

@@ -115,11 +115,12 @@ def read_tuned(path: str | None) -> dict | None:
 
 
 def gain_set_entries(tuned: dict | None) -> list[dict]:
-    """(controller, label, gains, mae_mm) of every gain set in a ``tuned_gains.json``."""
+    """(controller, label, gains, mae_mm, status, horizon, substeps) of every gain set in a ``tuned_gains.json``."""
     if not tuned:
         return []
     return [{"controller": s["controller"], "label": s["label"], "gains": s["gains"], "mae_mm": s.get("mae_mm"),
-             "status": s.get("status"), "horizon_s": tuned.get("settings", {}).get("horizon_s")}
+             "status": s.get("status"), "horizon_s": tuned.get("settings", {}).get("horizon_s"),
+             "substeps": s.get("substeps")}
             for s in tuned.get("gain_sets", [])]
 
 
@@ -138,11 +139,11 @@ def parse_warm(text: str) -> list[tuple[str, str]]:
 
 
 def warm_starts(tuned: dict | None, names: list[tuple[str, str]]) -> list[dict]:
-    """The named gain sets of ``tuned`` (controller, label, gains) in the order given; the fallback PD
-    if none of them is there."""
+    """The named gain sets of ``tuned`` (controller, label, gains, and ``substeps``: the RK4 steps per sample
+    their tuning numbers come from, if recorded) in the order given; the fallback PD if none of them is there."""
     sets = {(s["controller"], s["label"]): s for s in gain_set_entries(tuned)}
-    found = [{"controller": c, "label": lab, "gains": dict(sets[(c, lab)]["gains"])} for c, lab in names
-             if (c, lab) in sets]
+    found = [{"controller": c, "label": lab, "gains": dict(sets[(c, lab)]["gains"]),
+              "substeps": sets[(c, lab)]["substeps"]} for c, lab in names if (c, lab) in sets]
     return found or [{"controller": "pd", "label": "fallback", "gains": dict(FALLBACK_PD)}]
 
 
@@ -178,7 +179,10 @@ def solve_profile(sc: Scenario, margins: DesignMargins, start: dict, settings: O
     kept (else the lowest NLP MAE, reported ``not_verified``)."""
     m_nlp, capped = nlp_margins(margins)
     ctrl, gains = start["controller"], start["gains"]
-    warm = simulate(sc, ctrl, gains, integrator="rk", substeps=settings.substeps)
+    # the set's trajectory on the loop its numbers come from if that is finer (its `substeps`, e.g. RK4 x32 for
+    # an answer of the tuner's per-sample stage): near the stroke end RK4 x8 is off CVODES by up to 0.4 of
+    # Ps - Pr in pressure there, and the collocation NLP is warm-started from a trajectory, not from RK4's error
+    warm = simulate(sc, ctrl, gains, integrator="rk", substeps=max(settings.substeps, start.get("substeps") or 0))
     if warm.domain.stop_index is not None:
         log(f"  warm start {ctrl} {start['label']} stops at {warm.domain.stop_time_s} s ({warm.status}); "
             "the rest is held")

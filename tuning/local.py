@@ -469,19 +469,22 @@ def certificate(problem: DesignProblem, u, members=(0,), iterations: int = 0, tr
     return Certificate(reason == "converged", opt, tolerance, feas, active, method, iterations, reason)
 
 
-PATH_SUBSTEPS = 16
-"""RK4 steps per sample of ``path_sqp``'s working problem. From the committed ADRC ``tuned`` answer of the
-paper scenario (102.7235 mm, per-sample KKT 1.2e-3) the method (then with H = sigma I) on the tuner's 8
-steps stalled at 102.7192 mm (1.2e-3: its trial steps were rejected down to 1e-10; RK4 x8 does not
-resolve the emptying chamber next to the answer, ``tuning.tuner.PATH_FLAG``), on 16 it converged in 34
-iterations (27 s) to 102.5773 mm, on 32 in about 30 (40 s) to the same point. The point it reaches is certified on the tuner's 8 steps as well (``path_certificate``:
-2.3e-5 there), so 16 steps are needed to get there, not to certify it."""
-PATH_SQP_ITER = 80
-"""Iterations of ``path_sqp`` at most (and never more than the answer's ``--max-iter`` leaves). ADRC ``tuned``
-needs 46 .. 63 from the starts measured (``path_sqp``); ``tuned_b0`` is not certified in 100 (95.92 ->
-95.63 mm, KKT 1.4e-3, 78 s on RK4 x16 when the per-sample rows came from the virtual machine; 300 take 36 s
-with the compiled ``ehss_sym.fastpath.path_kernel`` and end stalled at KKT 1.0e-4, at a point RK4 x8 takes
-out of the domain), so the cap bounds what an answer that does not settle costs."""
+PATH_SUBSTEPS = 32
+"""RK4 steps per sample of ``path_sqp``'s working problem, and of the certificate and exact run of its point
+(``tuning.tuner._path_polish``). The nominal answers ride the stroke end, where a chamber is almost empty and
+the tuner's 8 steps leave RK4's stable range: at the paper scenario's winners RK4 x8 differs from CVODES by
+0.2 .. 0.4 of Ps - Pr in pressure at single samples, x16 by 1.6e-4 .. 1.4e-3, x32 by 2e-6 .. 6e-5. Measured
+from the ``tuned_b0`` KS answers of the default run (seed 0): run 2's (95.62 mm) is ``left_domain`` on x32 and
+under CVODES (it lives on the RK4 x8 error), and from run 3's (97.41 mm, KKT 0.35) the SQP on x16 made 200
+iterations to 94.03 mm, KKT 1e-2, at a point x8 takes out of the domain, while on x32 it converges in 120 to
+93.92 mm (KKT 1.4e-5; CVODES ``ok``, 93.917 mm, and ``ok`` over 10 s). ADRC ``tuned``: on x16 13 iterations
+to 102.5773 mm (KKT 1.7e-5), on x32 16 (KKT 3.0e-6), the same point. Before, the stage ran on 16 and its
+point was certified and re-run on the tuner's 8, which is why ``tuned_b0`` could not be certified."""
+PATH_SQP_ITER = 250
+"""Iterations of ``path_sqp`` at most (and never more than the answer's ``--max-iter`` leaves). ``tuned_b0``
+needs 120 .. 194 on RK4 x32 from run 3's KS answer (from the answers of two default runs), ADRC ``tuned``
+13 .. 63 from the starts measured; at about 0.3 s an iteration on x32 the cap bounds what an answer that
+does not settle costs to about 75 s."""
 PEAK_WINDOW = 2e-3
 """Local maxima in time of a path quantity within this of its bound (normalised) are linearised by
 ``path_sqp``, each with its two neighbouring samples: the maximum of a peak moves between samples as the
@@ -498,6 +501,8 @@ class PathSQP:
     optimality: float
     """Per-sample KKT residual on the working problem (``path_certificate``'s measure)."""
     reason: str
+    violation: float = 0.0
+    """Largest c_k + BACKOFF at the point (normalised; an ``infeasible start`` has it above FEAS_TOL)."""
 
 
 def _peak_rows(c: np.ndarray) -> list[tuple[int, int]]:
@@ -567,8 +572,9 @@ def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_S
 
     v, c, dc = evaluate(u)
     kkt, lam = _path_multipliers(problem, u, v, c, dc)
-    if not np.isfinite(kkt) or _path_worst(problem, v, c) > FEAS_TOL:
-        return PathSQP(u, float(v.J[0]), 0, kkt, "infeasible start")
+    worst = _path_worst(problem, v, c)
+    if not np.isfinite(kkt) or not worst <= FEAS_TOL:
+        return PathSQP(u, float(v.J[0]), 0, kkt, "infeasible start", worst)
     H, mu, it = 1e4 * np.eye(n), 0.0, 0
     while it < max_iter:
         if kkt <= tolerance:

@@ -25,6 +25,7 @@ import os
 import platform
 import sys
 import time
+from dataclasses import replace
 
 import casadi
 import numpy as np
@@ -225,12 +226,14 @@ def prepare(args) -> dict:
 
 
 def gain_set(scenario: Scenario, cfg, label: str, gains: list[float], margins: DesignMargins) -> dict:
-    """One entry of ``gain_sets``: exact re-simulation, spectral radius and stability margins."""
+    """One entry of ``gain_sets``: exact re-simulation (RK4 with ``cfg.substeps`` per sample, recorded as
+    ``substeps``), spectral radius and stability margins."""
     ctrl = cfg.controller
     g = gains_from_vector(ctrl, gains)
     r = simulate(scenario, ctrl, g, cfg.mode, "rk", substeps=cfg.substeps)
     rho = spectral_radius_or_none(scenario, ctrl, gains, cfg.substeps)
-    entry = {"controller": ctrl, "label": label, "gains": gains_dict(g), "mae_mm": r.metrics.mae_mm,
+    entry = {"controller": ctrl, "label": label, "gains": gains_dict(g), "substeps": cfg.substeps,
+             "mae_mm": r.metrics.mae_mm,
              "steady_mae_mm": r.metrics.steady_mae_mm, "lag_ms": r.metrics.lag_ms, "status": r.status,
              "stop_time_s": r.domain.stop_time_s, "spectral_radius": rho, "design_margins": margins.as_dict()}
     entry["margins"] = stability_margins(scenario, ctrl, gains)
@@ -313,7 +316,9 @@ def run(args, prep, log) -> dict:
         if res.best is None:
             continue
         b = res.best
-        entry = gain_set(sc, task.check_cfg, label, b.gains, margins)
+        # an answer of the per-sample stage is exact on its own, finer loop (tuning.tuner._path_polish)
+        loop = task.check_cfg if b.substeps is None else replace(task.check_cfg, substeps=b.substeps)
+        entry = gain_set(sc, loop, label, b.gains, margins)
         cert = b.certificate.as_dict()
         entry.update(certificate={k: cert[k] for k in ("converged", "optimality", "tolerance", "method",
                                                        "iterations", "probe", "path") if cert[k] is not None},

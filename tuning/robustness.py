@@ -24,7 +24,7 @@ evaluated through ``ehss_sym.executor.get_executor``; every run is deterministic
 byte-identical for any number of workers. No wall time goes into the files.
 
 Evaluation: the fast path of ``ehss_sym.batch.batch_metrics`` (fixed-step RK4, ``--substeps`` per
-sample, as the tuner uses): one compiled kernel with the plant parameters as a runtime input for
+sample, as the tuner uses, or a gain set's own finer ``substeps``: ``set_substeps``): one compiled kernel with the plant parameters as a runtime input for
 all members (``plants=``), or per member when the set ranges over a field that kernel fixes (the
 reference, the initial state); see ``evaluate_members``.
 
@@ -49,7 +49,8 @@ import numpy as np
 
 from ehss_sym import batch as ebatch
 from ehss_sym import io as eio
-from ehss_sym.cli import MAX_SAMPLES, _positive_float, _positive_int, check_run_size, debug_enabled, int_in, substeps_type
+from ehss_sym.cli import (MAX_SAMPLES, MAX_SUBSTEPS, _positive_float, _positive_int, check_run_size, debug_enabled,
+                         int_in, substeps_type)
 from ehss_sym.controllers import MODES
 from ehss_sym.errors import InputError
 from ehss_sym.executor import get_executor
@@ -175,7 +176,7 @@ def _task(item) -> list[list[tuple]]:
 
 # --------------------------------------------------------------------------- inputs
 def load_gain_sets(path: str) -> tuple[dict, list[dict]]:
-    """(the file's ``settings`` dict, its gain sets as [{controller, label, gains}]), validated."""
+    """(the file's ``settings`` dict, its gain sets as [{controller, label, gains, substeps}]), validated."""
     where = f"--gains {path!r}"
     try:
         with open(path, encoding="utf-8") as fh:
@@ -208,7 +209,10 @@ def load_gain_sets(path: str) -> tuple[dict, list[dict]]:
         if (ctrl, label) in seen:
             raise InputError(f"{at}: ({ctrl}, {label}) appears twice")
         seen.add((ctrl, label))
-        sets.append({"controller": ctrl, "label": label, "gains": gains_dict(g)})
+        own = s.get("substeps")
+        if own is not None and (isinstance(own, bool) or not isinstance(own, int) or not 1 <= own <= MAX_SUBSTEPS):
+            raise InputError(f"{at}: substeps must be an integer 1 .. {MAX_SUBSTEPS} or absent, got {own!r}")
+        sets.append({"controller": ctrl, "label": label, "gains": gains_dict(g), "substeps": own})
     return settings, sets
 
 
@@ -235,7 +239,8 @@ def build_parser() -> eio.OneLineArgumentParser:
     p.add_argument("--horizon", type=_positive_float("number of seconds"), default=None, metavar="SECONDS",
                    help="simulated time [s], a whole number of samples (default: the scenario's)")
     p.add_argument("--substeps", type=substeps_type, default=None, metavar="N",
-                   help=f"RK4 steps per sample (default: the gains file's, else {DEFAULT_SUBSTEPS})")
+                   help=f"RK4 steps per sample (default: the gains file's, else {DEFAULT_SUBSTEPS}); a gain set "
+                        "that records more (its 'substeps') is run with those")
     p.add_argument("--out", default="results", metavar="DIR", help="output directory (default: results/)")
     p.add_argument("--workers", type=_positive_int, default=None, metavar="N",
                    help="worker processes (default: all cores); the results do not depend on it")
@@ -307,25 +312,47 @@ def monte_carlo(scenario: Scenario, uset: UncertaintySet, sets: list[dict], samp
     members = [member(scenario, uset.values(row)) for row in values]
     shared = plant_input_ok(scenario, uset)
     records: dict[tuple[str, str], list[RunRecord]] = {}
-    for ctrl in CONTROLLERS:
-        mine = [s for s in sets if s["controller"] == ctrl]
-        if not mine:
-            continue
+    for ctrl, n, mine in loop_groups(sets, substeps):
         G = np.array([gains_vector(make_gains(ctrl, s["gains"])) for s in mine], float)
         done = []
         for a in range(0, samples, BLOCK):
             block = members[a:a + BLOCK]
             if shared:
-                done.extend(evaluate_members(ctrl, G, block, mode, substeps, scenario, executor))
+                done.extend(evaluate_members(ctrl, G, block, mode, n, scenario, executor))
             else:
-                items = [(ctrl, G, block[c:c + CHUNK], mode, substeps) for c in range(0, len(block), CHUNK)]
+                items = [(ctrl, G, block[c:c + CHUNK], mode, n) for c in range(0, len(block), CHUNK)]
                 for part in executor.map(_task, items):
                     done.extend(part)
             if log is not None:
-                log(f"[{ctrl}] {len(done)}/{samples} plants x {len(mine)} gain set{'s' * (len(mine) > 1)}")
+                log(f"[{ctrl} RK4 x{n}] {len(done)}/{samples} plants x {len(mine)} gain set{'s' * (len(mine) > 1)}")
         for j, s in enumerate(mine):
             records[(ctrl, s["label"])] = [run_record(row[j], m.params, uset.margins) for row, m in zip(done, members)]
     return values, records
+
+
+def _finer(entries: list[dict], substeps: int) -> str:
+    """The markdown's note on the gain sets run with more RK4 steps than the rest (``set_substeps``)."""
+    finer = [f"{e['controller']} {e['label']} with {e['substeps']}" for e in entries
+             if e.get("substeps", substeps) > substeps]
+    return f" ({', '.join(finer)}: the loop their tuning numbers come from)" if finer else ""
+
+
+def set_substeps(s: dict, substeps: int) -> int:
+    """RK4 steps per sample a gain set is run with: ``substeps``, or the set's own ``substeps`` if finer
+    (``tuning.optimize`` records the loop each set's numbers come from; a set certified on RK4 x32 can
+    leave the domain on x8 where x32 and CVODES agree it does not)."""
+    own = s.get("substeps")
+    return max(substeps, own) if isinstance(own, int) and not isinstance(own, bool) else substeps
+
+
+def loop_groups(sets: list[dict], substeps: int) -> list[tuple[str, int, list[dict]]]:
+    """(controller, RK4 steps per sample, gain sets) in controller order, then by steps (``set_substeps``)."""
+    out = []
+    for ctrl in CONTROLLERS:
+        mine = [s for s in sets if s["controller"] == ctrl]
+        for n in sorted({set_substeps(s, substeps) for s in mine}):
+            out.append((ctrl, n, [s for s in mine if set_substeps(s, substeps) == n]))
+    return out
 
 
 # --------------------------------------------------------------------------- other references
@@ -353,12 +380,9 @@ def reference_checks(scenario: Scenario, sets: list[dict], margins: DesignMargin
     (``run_record``: status ok and ``margins`` held). One row per (reference, gain set)."""
     rows = []
     for name, sc in other_references(scenario):
-        for ctrl in CONTROLLERS:
-            mine = [s for s in sets if s["controller"] == ctrl]
-            if not mine:
-                continue
+        for ctrl, n, mine in loop_groups(sets, substeps):
             G = np.array([gains_vector(make_gains(ctrl, s["gains"])) for s in mine], float)
-            for s, row in zip(mine, evaluate_members(ctrl, G, [sc], mode, substeps)[0]):
+            for s, row in zip(mine, evaluate_members(ctrl, G, [sc], mode, n)[0]):
                 rec = run_record(row, sc.params, margins)
                 rows.append({"reference": name, "controller": ctrl, "label": s["label"], "status": rec.status,
                              "ok": rec.ok, "mae_mm": _num(rec.mae_mm), "stroke_margin_mm": _num(rec.stroke_margin_mm),
@@ -412,6 +436,8 @@ def build_report(args, prep, values, records, references: list[dict], gains_labe
     change every run)."""
     sc, uset = prep["scenario"], prep["uset"]
     entries = [summarise(s, records[(s["controller"], s["label"])], values, uset) for s in prep["sets"]]
+    for s, e in zip(prep["sets"], entries):
+        e["substeps"] = set_substeps(s, prep["substeps"])
     for e in entries:
         mine = [r for r in references if (r["controller"], r["label"]) == (e["controller"], e["label"])]
         e["other_references"] = len(mine)
@@ -461,7 +487,8 @@ def markdown_text(report: dict) -> str:
         f"{s['samples']} plants drawn uniformly (seed {s['seed']}) around scenario `{s['scenario']}`: {ranges}; "
         f"all other fields as the scenario. Margins: pressure {m['pressure_margin']:g} of Ps - Pr, "
         f"stroke {m['stroke_margin_mm']:g} mm, current limit {limit}. {s['mode']} mode, RK4 with "
-        f"{s['substeps']} steps per sample, T = {s['horizon_s']:g} s. Gains from `{s['gains_file']}`.", "",
+        f"{s['substeps']} steps per sample{_finer(report['gain_sets'], s['substeps'])}, T = {s['horizon_s']:g} s. "
+        f"Gains from `{s['gains_file']}`.", "",
         "A run is ok when its status is `ok` and every margin held. MAE percentiles are over the runs that "
         "finished the horizon (`ok` or `left_domain`).", "",
         "| controller | label | fraction ok | ok | left_domain | invalid | diverged | margins violated | "

@@ -73,6 +73,7 @@ SUMMARY_ROWS = (
     ("steady MAE [mm]", lambda s: s.get("steady_mae_mm")),
     ("lag [ms]", lambda s: s.get("lag_ms")),
     ("status", lambda s: s.get("status")),
+    ("RK4 steps per sample", lambda s: s.get("substeps")),
     ("stop time [s]", lambda s: s.get("stop_time_s")),
     ("spectral radius", lambda s: s.get("spectral_radius")),
     ("gain margin [dB]", _margin("gain_margin_db")),

@@ -57,6 +57,11 @@ answers went ``invalid`` within twice the horizon on the nominal plant and faile
 with calls of 25 and 150 iterations per round the answers pass it (and the Monte Carlo check)."""
 NEW_PER_ROUND = 3
 """Members added to the active set per exchange round (the worst ones first)."""
+PATH_RESERVE = 100
+"""Iterations of an answer's ``--max-iter`` that the KS polish leaves to the per-sample stage (``_path_polish``).
+Measured on the paper scenario's ADRC ``tuned`` (seed 0): run 3's answer ends the local phase after 400 of
+its 600; with the polish taking all 200 left (KS residual 4.3e-3 -> 7.7e-4, the MAE unchanged at 102.5869 mm)
+the per-sample stage on RK4 x32 had 15 and stopped at KKT 3.4e-4, not certified."""
 PATH_FLAG = 1e-3
 """A winner whose tuning discretisation's y, P1 or P2 differs from CVODES's by more than this (normalised by the
 stroke or by Ps - Pr, at any sample; ``path_deviation``) is flagged. Not rejected: the trust check's CVODES run
@@ -85,6 +90,8 @@ class Answer:
     iterations: int = 0
     ks_gap: float | None = None
     check: dict | None = None
+    substeps: int | None = None
+    """RK4 steps per sample of ``mae_mm`` and ``status`` when not the task's (``_path_polish``'s answers)."""
 
     @property
     def score(self) -> float:
@@ -95,7 +102,7 @@ class Answer:
                 "certificate": self.certificate.as_dict(), "mae_mm": self.mae_mm, "status": self.status,
                 "inside_margins": self.inside, "worst_mae_mm": self.worst_mae_mm,
                 "worst_member": self.worst_member, "active_members": self.active_members,
-                "ks_gap": self.ks_gap, "check": self.check}
+                "ks_gap": self.ks_gap, "check": self.check, "substeps": self.substeps}
 
 
 @dataclass
@@ -303,8 +310,8 @@ def _finish(task: TuneTask, outs, executor, say) -> TuneResult:
     problem = DesignProblem(space, cfg, members, margins, task.ks_rho, compiled, executor if robust else None)
     if not robust and answers and not any(a.inside and a.certificate.converged for a in answers):
         inside = sorted((a for a in answers if a.inside), key=lambda a: a.score)
-        left = max_iter - inside[0].iterations if inside else 0
-        if left > 0:  # polish the best answer with what is left of its iteration budget
+        left = max_iter - inside[0].iterations - PATH_RESERVE if inside else 0
+        if left > 0:  # polish the best answer with what is left of its iteration budget, bar PATH_RESERVE
             a0 = inside[0]
             g = GlobalRun(a0.run, -1, space.unit(a0.gains), a0.score, 0, 0, "polish")
             a = _refine(problem, g, members, margins, left, objective, compiled, executor, say, label + " polish")
@@ -314,19 +321,19 @@ def _finish(task: TuneTask, outs, executor, say) -> TuneResult:
                 a.certificate.iterations = a.iterations
                 answers[answers.index(a0)] = a
     if not robust and answers:
-        _path_polish(task, problem, answers, say)
+        _path_polish(task, answers, say)
     best, flags = _winner(task, answers, executor)
     agree = 0
     if best is not None:
         agree = sum(1 for a in answers if a.inside and abs(a.score - best.score) <= AGREE_RTOL * best.score)
-        dev = (best.check or {}).get("path_deviation")
+        check = best.check or {}
+        dev = check.get("path_deviation")
         if dev and max(dev["y_over_stroke"], dev["P1_over_span"], dev["P2_over_span"]) > PATH_FLAG:
-            flags.append(f"{label}: the tuner's RK4 x{cfg.substeps} run of the winner differs from CVODES by "
+            flags.append(f"{label}: the tuner's RK4 x{check['path_substeps']} run of the winner differs from CVODES by "
                          f"{max(dev['P1_over_span'], dev['P2_over_span']):.2g} of Ps - Pr in pressure and "
                          f"{dev['y_over_stroke']:.2g} of the stroke in y ({dev['worst']} at t = {dev['worst_t_s']:.3f} s): "
                          f"its path constraints there were computed on an unresolved trajectory (CVODES keeps it "
                          f"inside the domain and margins)")
-        check = best.check or {}
         if check.get("long_inside_margins") and check.get("long_rk_inside_margins") is False:
             flags.append(f"{label}: over {check['long_horizon_s']:g} s the tuner's RK4 x{check['long_rk_substeps']} "
                          f"run of the winner ends {check['long_rk_status']} or outside the margins where CVODES "
@@ -335,41 +342,59 @@ def _finish(task: TuneTask, outs, executor, say) -> TuneResult:
                       busy + time.perf_counter() - t0)
 
 
-PATH_METHOD = (f"SQP with second-order correction on the per-sample path constraints (RK4 x{PATH_SUBSTEPS}), "
-               "KKT residual by LP over per-sample multipliers on the tuner's discretisation")
+PATH_METHOD = (f"SQP with second-order correction on the per-sample path constraints, KKT residual by LP over "
+               f"per-sample multipliers, both on RK4 x{PATH_SUBSTEPS}")
 
 
-def _path_polish(task: TuneTask, problem: DesignProblem, answers: list[Answer], say) -> None:
+def _path_polish(task: TuneTask, answers: list[Answer], say) -> None:
     """The best nominal answer inside the margins, if not certified, refined on the hard path constraints.
 
-    ``tuning.local.path_sqp`` runs on RK4 x PATH_SUBSTEPS from it, with what is left of the answer's
-    iteration budget (at most PATH_SQP_ITER); its point is then certified on the tuner's own
-    discretisation by ``path_certificate`` (per-sample multipliers) and replaces the answer if it is
-    inside the margins there and its exact MAE is not higher. The certificate says which problem it
-    certifies (``method``: the hard per-sample constraints, not the KS aggregates)."""
-    inside = sorted((a for a in answers if a.inside), key=lambda a: a.score)
-    if not inside or inside[0].certificate.converged:
-        return
-    a0 = inside[0]
-    left = min(PATH_SQP_ITER, task.max_iter - a0.iterations)  # --max-iter stays a hard limit per answer
-    if left <= 0:
-        return
+    ``tuning.local.path_sqp`` runs on RK4 x PATH_SUBSTEPS, with what is left of the answer's iteration
+    budget (at most PATH_SQP_ITER), from the best uncertified answer that is feasible there (an answer the
+    tuner's RK4 x8 keeps inside can violate the per-sample constraints, with their back-off, on the finer
+    loop: ``infeasible start``, and the next one is tried; on the paper scenario, seed 0, ``tuned_b0``'s
+    run 2 is even ``left_domain`` there and under CVODES). A restoration step (the least-norm step onto
+    the linearised constraints) was tried for such a start, measured on seed 2's ``tuned_b0`` run 2
+    (97.31 mm, violation 3.8e-5): it jumped to 116.8 mm, and the SQP from there stalled at 98.15 mm. Its point is certified on that same discretisation by ``path_certificate``
+    (per-sample multipliers) and replaces the answer if its exact run there (``Answer.substeps``) is
+    inside the margins and its MAE is not higher. The certificate says which problem it certifies
+    (``method``: the hard per-sample constraints on RK4 x PATH_SUBSTEPS, not the KS aggregates on the
+    tuner's RK4 x8, which does not resolve the emptying chamber at these answers: ``PATH_FLAG``)."""
     space, cfg, members, margins = task.space, task.cfg, task.members, task.margins
-    fine = DesignProblem(space, replace(cfg, substeps=PATH_SUBSTEPS), members[:1], margins, task.ks_rho,
-                         task.compiled)
-    say(f"[{task.label} {cfg.controller}] per-sample SQP from run {a0.run + 1}'s answer (KS residual "
-        f"{a0.certificate.optimality:.2e}): up to {left} iterations on RK4 x{PATH_SUBSTEPS}")
-    r = path_sqp(fine, space.unit(a0.gains), max_iter=left,
-                 log=lambda it, J, kkt: say(f"[{task.label} {cfg.controller}] per-sample SQP iteration {it}: "
-                                            f"J {J:.4f} mm, KKT {kkt:.2e}"))
-    pc = path_certificate(problem, r.u)
-    if pc["optimality"] is None:  # not finite on the tuner's discretisation
+    fine = None
+    for a0 in sorted((a for a in answers if a.inside), key=lambda a: a.score):
+        if a0.certificate.converged:
+            return
+        left = min(PATH_SQP_ITER, task.max_iter - a0.iterations)  # --max-iter stays a hard limit per answer
+        if left <= 0:
+            continue
+        if fine is None:
+            fine = DesignProblem(space, replace(cfg, substeps=PATH_SUBSTEPS), members[:1], margins, task.ks_rho,
+                                 task.compiled)
+        say(f"[{task.label} {cfg.controller}] per-sample SQP from run {a0.run + 1}'s answer (KS residual "
+            f"{a0.certificate.optimality:.2e}): up to {left} iterations on RK4 x{PATH_SUBSTEPS}")
+        r = path_sqp(fine, space.unit(a0.gains), max_iter=left,
+                     log=lambda it, J, kkt: say(f"[{task.label} {cfg.controller}] per-sample SQP iteration {it}: "
+                                                f"J {J:.4f} mm, KKT {kkt:.2e}"))
+        if r.reason == "infeasible start":
+            say(f"[{task.label} {cfg.controller}] run {a0.run + 1}'s answer is not feasible on RK4 x{PATH_SUBSTEPS} "
+                f"(a per-sample constraint with its back-off is violated by {r.violation:.1e}): not a start")
+            continue
+        _path_answer(task, fine, answers, a0, r, say)
         return
-    gains = space.gains(r.u)
-    maes, inside_now, status, _ = exact_members(cfg, members, gains, margins, task.compiled)
-    say(f"[{task.label} {cfg.controller}] per-sample SQP from run {a0.run + 1}'s answer: {r.iterations} iterations, "
-        f"{r.reason} (KKT {r.optimality:.2e} on RK4 x{PATH_SUBSTEPS}, {pc['optimality']:.2e} on x{cfg.substeps}), "
-        f"exact MAE {_f(maes[0])} mm, {status[0]}")
+
+
+def _path_answer(task: TuneTask, fine: DesignProblem, answers: list[Answer], a0: Answer, r, say) -> None:
+    """``_path_polish``'s point ``r`` (from answer ``a0``), certified and re-run on ``fine``'s loop; it
+    replaces ``a0`` if inside the margins there with a MAE no higher."""
+    pc = path_certificate(fine, r.u)
+    if pc["optimality"] is None:  # not finite
+        return
+    gains = task.space.gains(r.u)
+    maes, inside_now, status, _ = exact_members(fine.cfg, task.members[:1], gains, task.margins, task.compiled)
+    say(f"[{task.label} {task.cfg.controller}] per-sample SQP from run {a0.run + 1}'s answer: {r.iterations} "
+        f"iterations, {r.reason} (KKT {pc['optimality']:.2e} on RK4 x{PATH_SUBSTEPS}), exact MAE {_f(maes[0])} mm "
+        f"there, {status[0]}")
     if not (inside_now[0] and maes[0] is not None and maes[0] <= a0.mae_mm):
         return
     converged = bool(pc["below_tolerance"])
@@ -381,7 +406,8 @@ def _path_polish(task: TuneTask, problem: DesignProblem, answers: list[Answer], 
                        path=pc)
     answers[answers.index(a0)] = Answer(a0.run, gains, cert, maes[0], status[0], True, active_members=[0],
                                         iterations=a0.iterations + r.iterations,
-                                        ks_gap=problem.ks_gap(problem.member_values(r.u, [0], False)))
+                                        ks_gap=fine.ks_gap(fine.member_values(r.u, [0], False)),
+                                        substeps=fine.cfg.substeps)
 
 
 def _winner(task: TuneTask, answers: list[Answer], executor) -> tuple[Answer | None, list[str]]:
@@ -426,7 +452,11 @@ def _winner(task: TuneTask, answers: list[Answer], executor) -> tuple[Answer | N
 
 
 def _trust(task: TuneTask, a: Answer, executor) -> dict:
-    return trust_check(task.cfg, task.members[0], a.gains, a.mae_mm, task.margins, task.check_cfg, task.members,
+    """``trust_check`` of answer ``a`` against the loop its exact numbers come from (``Answer.substeps``)."""
+    cfg, check_cfg = task.cfg, task.check_cfg
+    if a.substeps is not None:  # a nominal answer of _path_polish: its own loop, for the long run too
+        cfg = check_cfg = replace(task.cfg, substeps=a.substeps)
+    return trust_check(cfg, task.members[0], a.gains, a.mae_mm, task.margins, check_cfg, task.members,
                        a.worst_mae_mm, task.compiled, executor)
 
 
