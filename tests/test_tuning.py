@@ -71,8 +71,8 @@ def test_the_winner_is_certified_and_no_feasible_neighbour_is_better(pd_run):
     tuned = _set(report, "pd", "tuned")
     cert = tuned["certificate"]
     assert cert["converged"] and cert["optimality"] <= cert["tolerance"] == KKT_TOL
-    assert set(cert) == {"converged", "optimality", "tolerance", "method", "iterations"}
-    assert cert["iterations"] <= 150
+    assert set(cert) == {"converged", "optimality", "tolerance", "method", "iterations", "resolved"}
+    assert cert["resolved"]["substeps"] == 32 and cert["iterations"] <= 150
     sc = Scenario(horizon=1.0)
     cfg = loop_config(sc, "pd", "sampled", "rk", report["settings"]["substeps"])
     space = SearchSpace.build("pd", ("Kp", "Kd"), [2.0, 0.06])
@@ -84,6 +84,30 @@ def test_the_winner_is_certified_and_no_feasible_neighbour_is_better(pd_run):
         v = prob.member_values(u0 + np.array(du))
         if np.max(v.c) <= 0:
             assert v.J[0] >= J0 - 1e-6 * J0, (du, v.J[0], J0)
+
+
+def test_resolved_check_records_the_finer_loops_certificate_and_flags_a_point_that_fails_it(pd_run):
+    """``tuner.resolved_check``: the winner's record is ``path_certificate`` on an RK4 x32 problem built here
+    (the same point); 5 % off in Kp the point is not stationary there, and the check says so in a flag."""
+    from tuning import tuner
+    from tuning.local import Certificate, path_certificate
+
+    _, report = pd_run
+    tuned = _set(report, "pd", "tuned")
+    sc = Scenario(horizon=1.0)
+    space = SearchSpace.build("pd", ("Kp", "Kd"), [2.0, 0.06])
+    task = tuner.TuneTask("tuned", space, loop_config(sc, "pd", "sampled", "rk", 8), (sc,), DesignMargins(), 2, 0,
+                          10, 150)
+    fine = DesignProblem(space, loop_config(sc, "pd", "sampled", "rk", 32), (sc,), DesignMargins())
+    gains = [tuned["gains"]["Kp"], tuned["gains"]["Kd"]]
+    want = path_certificate(fine, space.unit(gains))
+    assert tuned["certificate"]["resolved"]["optimality"] == pytest.approx(want["optimality"], rel=1e-9)
+    assert tuned["certificate"]["resolved"]["below_tolerance"] == want["below_tolerance"]
+    off = tuner.Answer(0, [1.05 * gains[0], gains[1]], Certificate(True, 0.0, KKT_TOL, 0.0, [], "t", 1, "converged"),
+                       None, "ok", True)
+    flags = tuner.resolved_check(task, off)
+    assert not off.certificate.resolved["below_tolerance"] and off.certificate.resolved["substeps"] == 32
+    assert len(flags) == 1 and "not on the per-sample path constraints on RK4 x32" in flags[0]
 
 
 def test_same_seed_gives_identical_gains_and_tables(pd_run, tmp_path):

@@ -88,6 +88,10 @@ class Certificate:
     path: dict | None = None
     """For a feasible one-plant answer that is not converged: ``path_certificate``, the same measure against
     the hard path constraints sample by sample."""
+    resolved: dict | None = None
+    """For a nominal winner certified on the tuner's RK4 loop: ``path_certificate`` of the same point on RK4 x
+    ``PATH_SUBSTEPS`` (``tuning.tuner.resolved_check``), where the tuner's loop does not resolve the pressure
+    next to the stroke end; ``substeps``, ``optimality``, ``feasibility``, ``below_tolerance``."""
 
     def as_dict(self) -> dict:
         def num(x):
@@ -95,7 +99,8 @@ class Certificate:
 
         return {"converged": self.converged, "optimality": num(self.optimality), "tolerance": self.tolerance,
                 "feasibility": num(self.feasibility), "active": self.active, "method": self.method,
-                "iterations": self.iterations, "reason": self.reason, "probe": self.probe, "path": self.path}
+                "iterations": self.iterations, "reason": self.reason, "probe": self.probe, "path": self.path,
+                "resolved": self.resolved}
 
 
 class _Memo:

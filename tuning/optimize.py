@@ -321,7 +321,8 @@ def run(args, prep, log) -> dict:
         entry = gain_set(sc, loop, label, b.gains, margins)
         cert = b.certificate.as_dict()
         entry.update(certificate={k: cert[k] for k in ("converged", "optimality", "tolerance", "method",
-                                                       "iterations", "probe", "path") if cert[k] is not None},
+                                                       "iterations", "probe", "path", "resolved")
+                                  if cert[k] is not None},
                      termination=cert["reason"], ks_gap=b.ks_gap, free=list(space.free),
                      agreement={"runs": len(res.global_runs), "within_0.5%": res.agreement},
                      check=b.check)

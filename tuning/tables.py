@@ -27,7 +27,7 @@ def _cert(s):
     c = s.get("certificate")
     if not c:
         return None
-    return f"converged{per_sample(c)} (KKT {c['optimality']:.1e} <= {c['tolerance']:.0e})" \
+    return f"converged{per_sample(c)} (KKT {c['optimality']:.1e} <= {c['tolerance']:.0e}{resolved_text(c)})" \
         if c["converged"] else ("NOT converged (KKT " + ("n/a" if c["optimality"] is None else f"{c['optimality']:.1e}")
                                 + probe_text(c.get("probe")) + path_text(c.get("path")) + ")")
 
@@ -49,6 +49,15 @@ def probe_text(p) -> str:
     elif edge:
         text += f", at step {p['edge_step']:.0e} {edge} crosses its bound"
     return text
+
+
+def resolved_text(c) -> str:
+    """A winner's certificate on the finer loop (``tuning.tuner.resolved_check``), if it was made."""
+    r = c.get("resolved")
+    if not r:
+        return ""
+    opt = "n/a" if r.get("optimality") is None else f"{r['optimality']:.1e}"
+    return f"; per-sample on RK4 x{r['substeps']}: {opt}"
 
 
 def path_text(p) -> str:

@@ -323,6 +323,8 @@ def _finish(task: TuneTask, outs, executor, say) -> TuneResult:
     if not robust and answers:
         _path_polish(task, answers, say)
     best, flags = _winner(task, answers, executor)
+    if best is not None and not robust and best.substeps is None and best.certificate.converged:
+        flags += resolved_check(task, best)
     agree = 0
     if best is not None:
         agree = sum(1 for a in answers if a.inside and abs(a.score - best.score) <= AGREE_RTOL * best.score)
@@ -340,6 +342,24 @@ def _finish(task: TuneTask, outs, executor, say) -> TuneResult:
                          f"keeps it inside: a defect of that discretisation, not of the gains")
     return TuneResult(label, ctrl, space, margins, best, answers, granted, agree, flags,
                       busy + time.perf_counter() - t0)
+
+
+def resolved_check(task: TuneTask, a: Answer) -> list[str]:
+    """A nominal winner certified on the tuner's loop, certified again on RK4 x PATH_SUBSTEPS (one point: the
+    virtual machine, no kernel to compile): ``certificate.resolved``, and a flag if it is not below the
+    tolerance there. The tuner's RK4 x8 is off CVODES by 0.2 of Ps - Pr in P1 at PD ``tuned``'s answer of the
+    paper scenario (``PATH_FLAG``); on x32 that answer's per-sample residual is 2.2e-5 (y_min at 0.765 s
+    carries the multiplier), so its certificate does not rest on the unresolved samples."""
+    fine = DesignProblem(task.space, replace(task.cfg, substeps=PATH_SUBSTEPS), task.members[:1], task.margins,
+                         task.ks_rho, compiled=False)
+    pc = path_certificate(fine, task.space.unit(a.gains))
+    a.certificate.resolved = {"substeps": PATH_SUBSTEPS, "optimality": pc["optimality"],
+                              "feasibility": pc.get("feasibility"), "below_tolerance": bool(pc["below_tolerance"])}
+    if pc["below_tolerance"]:
+        return []
+    opt = "not finite" if pc["optimality"] is None else f"{pc['optimality']:.2e}"
+    return [f"{task.label}: the winner is certified on RK4 x{task.cfg.substeps} but not on the per-sample path "
+            f"constraints on RK4 x{PATH_SUBSTEPS} (KKT {opt}, feasibility {pc.get('feasibility')})"]
 
 
 PATH_METHOD = (f"SQP with second-order correction on the per-sample path constraints, KKT residual by LP over "
