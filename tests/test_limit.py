@@ -188,8 +188,12 @@ def _tuned_file(tmp_path) -> str:
 def test_every_warm_start_is_solved_and_the_best_verified_one_is_kept_on_any_number_of_workers(tmp_path):
     """Two warm starts (PD and ADRC trajectories) on 30 ms: both are listed with their own warm-start MAE,
     the kept answer is the verified one with the lowest CVODES MAE, and 1 or 2 workers give the same file
-    (wall times aside)."""
+    (wall times aside). The ADRC set records ``substeps`` 32 (a per-sample answer of the tuner): its
+    trajectory is simulated on that loop, the PD one on the NLP settings' 8."""
     tuned = _tuned_file(tmp_path)
+    doc = json.loads(open(tuned).read())
+    doc["gain_sets"][1]["substeps"] = 32
+    open(tuned, "w").write(json.dumps(doc))
     docs = []
     for workers in ("1", "2"):
         out = tmp_path / f"w{workers}"
@@ -203,10 +207,10 @@ def test_every_warm_start_is_solved_and_the_best_verified_one_is_kept_on_any_num
             starts = e["warm_starts"]
             assert [(w["controller"], w["label"]) for w in starts] == [("pd", "tuned"), ("adrc", "tuned")]
             # the warm-start trajectories' own MAE over the 30 ms, by plain simulate
-            for w, ctrl in zip(starts, ("pd", "adrc")):
+            for w, ctrl, n in zip(starts, ("pd", "adrc"), (8, 32)):
                 g = TUNED_PD if ctrl == "pd" else json.loads(open(tuned).read())["gain_sets"][1]["gains"]
-                r = simulate(preset("paper").with_horizon(0.03), ctrl, g, integrator="rk", substeps=8)
-                assert w["warm_mae_mm"] == pytest.approx(r.metrics.mae_mm, rel=1e-9)
+                r = simulate(preset("paper").with_horizon(0.03), ctrl, g, integrator="rk", substeps=n)
+                assert w["warm_substeps"] == n and w["warm_mae_mm"] == pytest.approx(r.metrics.mae_mm, rel=1e-9)
             verified = [w["verified_mae_mm"] for w in starts if w["status"] == "verified"]
             assert verified and e["status"] == "verified" and e["verified_mae_mm"] == min(verified), name
 

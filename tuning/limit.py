@@ -182,7 +182,8 @@ def solve_profile(sc: Scenario, margins: DesignMargins, start: dict, settings: O
     # the set's trajectory on the loop its numbers come from if that is finer (its `substeps`, e.g. RK4 x32 for
     # an answer of the tuner's per-sample stage): near the stroke end RK4 x8 is off CVODES by up to 0.4 of
     # Ps - Pr in pressure there, and the collocation NLP is warm-started from a trajectory, not from RK4's error
-    warm = simulate(sc, ctrl, gains, integrator="rk", substeps=max(settings.substeps, start.get("substeps") or 0))
+    warm_substeps = max(settings.substeps, start.get("substeps") or 0)
+    warm = simulate(sc, ctrl, gains, integrator="rk", substeps=warm_substeps)
     if warm.domain.stop_index is not None:
         log(f"  warm start {ctrl} {start['label']} stops at {warm.domain.stop_time_s} s ({warm.status}); "
             "the rest is held")
@@ -234,7 +235,7 @@ def solve_profile(sc: Scenario, margins: DesignMargins, start: dict, settings: O
         "fs": sc.fs,
         "max_abs_current_a": float(np.max(np.abs(res.current))),
         "warm_start": {"controller": ctrl, "label": start["label"], "gains": gains, "mae_mm": warm.metrics.mae_mm,
-                       "status": warm.status},
+                       "status": warm.status, "substeps": warm_substeps},
         "current": [float(x) for x in res.current],
     }
     return entry, res, check
@@ -261,7 +262,7 @@ def _rank(out) -> tuple:
 
 def _start_summary(entry: dict) -> dict:
     w = entry["warm_start"]
-    return {"controller": w["controller"], "label": w["label"], "warm_mae_mm": w["mae_mm"],
+    return {"controller": w["controller"], "label": w["label"], "warm_mae_mm": w["mae_mm"], "warm_substeps": w["substeps"],
             "mae_mm": entry["mae_mm"], "verified_mae_mm": entry["verified_mae_mm"], "status": entry["status"],
             "ipopt_status": entry["solver"]["status"], "iterations": entry["solver"]["iterations"]}
 
