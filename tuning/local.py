@@ -478,7 +478,8 @@ PATH_SUBSTEPS = 32
 """RK4 steps per sample of ``path_sqp``'s working problem, and of the certificate and exact run of its point
 (``tuning.tuner._path_polish``). The nominal answers ride the stroke end, where a chamber is almost empty and
 the tuner's 8 steps leave RK4's stable range: at the paper scenario's winners RK4 x8 differs from CVODES by
-0.2 .. 0.4 of Ps - Pr in pressure at single samples, x16 by 1.6e-4 .. 1.4e-3, x32 by 2e-6 .. 6e-5. Measured
+0.2 .. 0.4 of Ps - Pr in pressure at single samples, x16 by 1.6e-4 .. 1.4e-3, x32 by 2e-6 .. 6e-5 (and by
+8.3e-3 at the b0-free optimum the stage then reaches, which rides the stroke end closer still; flagged). Measured
 from the ``tuned_b0`` KS answers of the default run (seed 0): run 2's (95.62 mm) is ``left_domain`` on x32 and
 under CVODES (it lives on the RK4 x8 error), and from run 3's (97.41 mm, KKT 0.35) the SQP on x16 made 200
 iterations to 94.03 mm, KKT 1e-2, at a point x8 takes out of the domain, while on x32 it converges in 120 to
