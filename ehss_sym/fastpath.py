@@ -292,17 +292,25 @@ def build_shared(name: str, source: str, compiler: str | None = None) -> Path:
     return target
 
 
+LOADED: dict[str, Path] = {}
+"""The shared object of every kernel ``load_kernel`` loaded in this process, by name (``path_kernel``
+loads a second entry of the same object from it instead of generating the source again)."""
+
+
 def load_kernel(name: str, source: str, compiler: str) -> ca.Function:
     """``ca.external`` of the verified cached kernel; a load failure is said in one line, the kernel
-    is rebuilt once and loaded again (RuntimeError if that fails too)."""
+    is rebuilt once and loaded again (RuntimeError if that fails too). Its path goes to ``LOADED``."""
     path = build_shared(name, source, compiler)
     try:
-        return ca.external(name, str(path))
+        f = ca.external(name, str(path))
     except RuntimeError as exc:
         first = next((ln.strip() for ln in str(exc).splitlines() if ln.strip()), "")
         _say_once(f"load-{name}", f"loading cached kernel {path.name} failed ({first[:160]}): rebuilding it")
         discard_cached(path)
-        return ca.external(name, str(build_shared(name, source, compiler)))
+        path = build_shared(name, source, compiler)
+        f = ca.external(name, str(path))
+    LOADED[name] = path
+    return f
 
 
 # ------------------------------------------------------------------------------------------ kernels
@@ -911,15 +919,16 @@ def path_kernel(spec: KernelSpec, compiled: bool = True) -> ca.Function:
 def _path_kernel(spec: KernelSpec, compiled: bool) -> ca.Function:
     if spec.kind != "objective" or spec.substep_tol is not None:
         raise ValueError(f"path_kernel needs a fixed-step objective kernel, not {spec.label}")
-    compiler = find_compiler() if compiled else None
-    if compiler is not None:
-        try:
-            kernel(spec, True)  # built, verified and loaded once (a damaged cached one is rebuilt there)
-            return ca.external(f"{spec.label}_path", str(build_shared(spec.label, kernel_source(spec), compiler)))
-        except (RuntimeError, OSError) as exc:
-            STATS.fallbacks += 1
-            _say_once(f"path-{spec.label}", f"loading the path trajectory of {spec.label} failed "
-                                            f"({str(exc)[:200]}); using CasADi's virtual machine")
+    if compiled:
+        kernel(spec, True)  # built, verified and loaded once (a damaged cached one is rebuilt there)
+        path = LOADED.get(spec.label)  # absent when the kernel itself fell back to the VM (said there)
+        if path is not None:
+            try:
+                return ca.external(f"{spec.label}_path", str(path))
+            except RuntimeError as exc:
+                STATS.fallbacks += 1
+                _say_once(f"path-{spec.label}", f"loading the path trajectory of {spec.label} failed "
+                                                f"({str(exc)[:200]}); using CasADi's virtual machine")
     step, _, init = kernel_functions(spec)
     ins = [ca.MX.sym("g", step.size1_in(3))] + ([ca.MX.sym("p", step.size1_in(4))] if spec.param_input else [])
     Z0 = init(ins[1]) if spec.param_input else ca.DM(init)
@@ -937,6 +946,7 @@ def kernel(spec: KernelSpec, compiled: bool = True) -> ca.Function:
 def clear_kernel_cache() -> None:
     """Forget the kernels loaded by this process (the disk cache stays)."""
     _kernel.cache_clear()
+    LOADED.clear()
 
 
 @lru_cache(maxsize=None)

@@ -344,15 +344,19 @@ def _finish(task: TuneTask, outs, executor, say) -> TuneResult:
                       busy + time.perf_counter() - t0)
 
 
+def _fine_problem(task: TuneTask, compiled: bool) -> DesignProblem:
+    """The nominal plant's problem of ``task`` on RK4 x PATH_SUBSTEPS (the per-sample stage's loop)."""
+    return DesignProblem(task.space, replace(task.cfg, substeps=PATH_SUBSTEPS), task.members[:1], task.margins,
+                         task.ks_rho, compiled)
+
+
 def resolved_check(task: TuneTask, a: Answer) -> list[str]:
     """A nominal winner certified on the tuner's loop, certified again on RK4 x PATH_SUBSTEPS (one point: the
     virtual machine, no kernel to compile): ``certificate.resolved``, and a flag if it is not below the
     tolerance there. The tuner's RK4 x8 is off CVODES by 0.2 of Ps - Pr in P1 at PD ``tuned``'s answer of the
     paper scenario (``PATH_FLAG``); on x32 that answer's per-sample residual is 2.2e-5 (y_min at 0.765 s
     carries the multiplier), so its certificate does not rest on the unresolved samples."""
-    fine = DesignProblem(task.space, replace(task.cfg, substeps=PATH_SUBSTEPS), task.members[:1], task.margins,
-                         task.ks_rho, compiled=False)
-    pc = path_certificate(fine, task.space.unit(a.gains))
+    pc = path_certificate(_fine_problem(task, compiled=False), task.space.unit(a.gains))
     a.certificate.resolved = {"substeps": PATH_SUBSTEPS, "optimality": pc["optimality"],
                               "feasibility": pc.get("feasibility"), "below_tolerance": bool(pc["below_tolerance"])}
     if pc["below_tolerance"]:
@@ -380,7 +384,7 @@ def _path_polish(task: TuneTask, answers: list[Answer], say) -> None:
     inside the margins and its MAE is not higher. The certificate says which problem it certifies
     (``method``: the hard per-sample constraints on RK4 x PATH_SUBSTEPS, not the KS aggregates on the
     tuner's RK4 x8, which does not resolve the emptying chamber at these answers: ``PATH_FLAG``)."""
-    space, cfg, members, margins = task.space, task.cfg, task.members, task.margins
+    space, cfg = task.space, task.cfg
     fine = None
     for a0 in sorted((a for a in answers if a.inside), key=lambda a: a.score):
         if a0.certificate.converged:
@@ -389,8 +393,7 @@ def _path_polish(task: TuneTask, answers: list[Answer], say) -> None:
         if left <= 0:
             continue
         if fine is None:
-            fine = DesignProblem(space, replace(cfg, substeps=PATH_SUBSTEPS), members[:1], margins, task.ks_rho,
-                                 task.compiled)
+            fine = _fine_problem(task, task.compiled)
         say(f"[{task.label} {cfg.controller}] per-sample SQP from run {a0.run + 1}'s answer (KS residual "
             f"{a0.certificate.optimality:.2e}): up to {left} iterations on RK4 x{PATH_SUBSTEPS}")
         r = path_sqp(fine, space.unit(a0.gains), max_iter=left,
