@@ -1,8 +1,9 @@
 """One executor seam for everything that evaluates many runs.
 
 ``get_executor(workers, scheduler)`` returns an object with ``map(fn, items) -> list`` (results in
-the order of ``items``) and ``workers``: local forked worker processes by default, a Dask
-distributed cluster when a scheduler address is given (``--scheduler tcp://HOST:PORT`` or
+the order of ``items``), ``submit(fn, item) -> future`` and ``wait_first(futures) -> the done ones``
+(for work whose next tasks depend on what has finished: ``tuning.tuner.tune_many``) and ``workers``:
+local forked worker processes by default, a Dask distributed cluster when a scheduler address is given (``--scheduler tcp://HOST:PORT`` or
 ``$EHSS_DASK_SCHEDULER``; Dask is the optional extra ``[dask]``).
 
 Callers chunk their work deterministically (a fixed chunk size, never one chunk per worker) and
@@ -36,6 +37,25 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+def _done_future(fn, item):
+    """A finished ``concurrent.futures.Future`` of ``fn(item)``, run here and now."""
+    import concurrent.futures
+
+    f = concurrent.futures.Future()
+    try:
+        f.set_result(fn(item))
+    except Exception as exc:  # noqa: BLE001 - handed to whoever asks for the result, as a pool would
+        f.set_exception(exc)
+    return f
+
+
+def _wait_first(futures) -> set:
+    """The done ones among ``concurrent.futures`` futures, waiting until at least one is."""
+    import concurrent.futures
+
+    return set(concurrent.futures.wait(futures, return_when=concurrent.futures.FIRST_COMPLETED).done)
+
+
 class SerialExecutor:
     """Runs every task in this process, in order."""
 
@@ -43,6 +63,12 @@ class SerialExecutor:
 
     def map(self, fn, items) -> list:
         return [fn(x) for x in items]
+
+    def submit(self, fn, item):
+        return _done_future(fn, item)
+
+    def wait_first(self, futures) -> set:
+        return _wait_first(futures)
 
 
 _POOLS: dict[int, object] = {}
@@ -89,6 +115,15 @@ class LocalExecutor:
             return [fn(x) for x in items]
         return list(self._pool().map(fn, items))
 
+    def submit(self, fn, item):
+        """``fn(item)`` on a worker (here, inside a worker or without ``fork``): a ``concurrent.futures.Future``."""
+        if self.workers < 2 or not hasattr(os, "fork") or _in_worker():
+            return _done_future(fn, item)
+        return self._pool().submit(fn, item)
+
+    def wait_first(self, futures) -> set:
+        return _wait_first(futures)
+
 
 class DaskExecutor:
     """Tasks on a Dask distributed cluster: one Dask task per item, gathered in order.
@@ -125,6 +160,17 @@ class DaskExecutor:
         tag = uuid.uuid4().hex[:12]
         futures = self.client.map(fn, items, key=[f"ehss-{tag}-{k}" for k in range(len(items))], pure=False)
         return self.client.gather(futures)
+
+    def submit(self, fn, item):
+        """``fn(item)`` as one Dask task: a ``distributed.Future`` (``.result()`` as in concurrent.futures)."""
+        return self.client.submit(fn, item, key=f"ehss-{uuid.uuid4().hex[:12]}", pure=False)
+
+    def wait_first(self, futures) -> set:
+        from distributed import as_completed  # on this client's loop (it need not be the default client)
+
+        futures = list(futures)
+        first = next(as_completed(futures, loop=self.client.loop))
+        return {first} | {f for f in futures if f.done()}
 
 
 _DASK: dict[str, DaskExecutor] = {}

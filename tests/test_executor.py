@@ -133,3 +133,46 @@ def test_a_task_that_maps_again_runs_its_map_in_its_worker():
     n(n-1)(2n-1)/6."""
     out = LocalExecutor(2).map(_nested_sum, [3, 4, 5])
     assert out == [n * (n - 1) * (2 * n - 1) // 6 for n in (3, 4, 5)]
+
+
+def _fail(x):
+    raise ValueError(f"bad {x}")
+
+
+@pytest.mark.parametrize("make", [SerialExecutor, lambda: LocalExecutor(2)], ids=["serial", "pool"])
+def test_submit_and_wait_first_give_each_tasks_result_or_its_error(make):
+    """``submit`` / ``wait_first`` (``tuning.tuner._schedule``): every future's result is fn(item), 0..9
+    squared; waiting returns at least one done future each time until all are; an error is raised by
+    ``result()``, not lost."""
+    ex = make()
+    futures = {ex.submit(_square, k): k for k in range(10)}
+    got, pending = {}, set(futures)
+    while pending:
+        done = ex.wait_first(pending)
+        assert done and done <= pending
+        for f in done:
+            got[futures[f]] = f.result()
+        pending -= done
+    assert got == {k: k * k for k in range(10)}
+    with pytest.raises(ValueError, match="bad 3"):
+        ex.submit(_fail, 3).result()
+
+
+def _nested_submit(n):
+    """Inside a pool worker ``submit`` runs in that worker (no pool of its own), like ``map``."""
+    f = LocalExecutor(2).submit(_square, n)
+    return f.done(), f.result()
+
+
+def test_submit_inside_a_worker_runs_there():
+    assert LocalExecutor(2).map(_nested_submit, [3, 4]) == [(True, 9), (True, 16)]
+
+
+@pytest.mark.slow
+def test_dask_submit_and_wait_first(cluster):
+    dask_ex = get_executor(scheduler=cluster)
+    futures = {dask_ex.submit(_square, k): k for k in range(6)}
+    done = set()
+    while len(done) < len(futures):
+        done |= dask_ex.wait_first(set(futures) - done)
+    assert sorted(f.result() for f in futures) == sorted(k * k for k in range(6))

@@ -554,3 +554,84 @@ def test_path_polish_replaces_the_best_uncertified_answer_only_when_its_exact_ru
     assert new.certificate.converged and new.certificate.optimality == 3e-6 and new.certificate.path is pc
     assert new.certificate.method == tuner.PATH_METHOD and new.iterations == new.certificate.iterations == 17
     assert new.certificate.active == ["y_max at 0.005 s"]
+
+
+class _Deferred:
+    """An executor of ``workers`` slots whose tasks run only when waited for, oldest first, so the order in
+    which ``tuner._schedule`` submits and what it has seen done by then are observable."""
+
+    def __init__(self, workers: int):
+        import concurrent.futures
+
+        self.workers, self.pending, self.events, self.peak = workers, [], [], 0
+        self._future = concurrent.futures.Future
+
+    def submit(self, fn, item):
+        f = self._future()
+        self.pending.append((f, fn, item))
+        self.peak = max(self.peak, len(self.pending))
+        self.events.append(("submit", _event(item)))
+        return f
+
+    def wait_first(self, futures):
+        f, fn, item = self.pending.pop(0)
+        f.set_result(fn(item))
+        self.events.append(("done", _event(item)))
+        return {f}
+
+
+def _event(item):
+    kind, arg = item
+    if kind == "run":
+        return ("run", arg[0].task.label, arg[0].run)
+    if kind == "fine":
+        return ("fine", arg.label, None)
+    return ("finish", arg[0].label, None)
+
+
+def test_schedule_finishes_a_set_once_its_runs_and_build_are_done_and_before_waiting_runs(monkeypatch):
+    """``tuner._schedule`` on a stand-in executor of 2 slots (the items' work stubbed): never more than 2 items
+    at once; a nominal set's x32 build only once one of its runs ends uncertified (``big``; ``small``'s runs
+    all certify, ``rob`` is robust: none), and ahead of the runs still waiting; a set's finish only after all
+    its runs and its build are done, and ahead of runs still waiting; each set's result built from its own
+    runs in run order; the finishes' log lines handed to ``say``."""
+    from types import SimpleNamespace
+
+    from tuning import tuner
+
+    def work(item):
+        kind, arg = item
+        if kind == "run":
+            job = arg[0]
+            answer = SimpleNamespace(inside=True, certificate=SimpleNamespace(converged=job.task.label != "big"))
+            return (job.task.label, answer, job.run)
+        if kind == "fine":
+            return None
+        task, outs, _ = arg
+        return (task.label, [(o[0], o[2]) for o in outs]), [f"{task.label} finished"]
+
+    monkeypatch.setattr(tuner, "_work_item", work)
+    sc = Scenario(horizon=0.2)
+    space = SearchSpace.build("pd", ("Kp", "Kd"), [2.0, 0.06])
+    cfg = loop_config(sc, "pd", "sampled", "rk", 8)
+    big = tuner.TuneTask("big", space, cfg, (sc,), DesignMargins(), 1, 0, 10 ** 6, 150)
+    small = tuner.TuneTask("small", space, cfg, (sc,), DesignMargins(), 3, 0, 10, 150)
+    rob = tuner.TuneTask("rob", space, cfg, (sc, sc), DesignMargins(), 2, 0, 10, 150)
+    tasks = [small, rob, big]
+    jobs = [(t, j) for t, task in enumerate(tasks) for j in task.jobs()]
+    ex, said = _Deferred(2), []
+    results = tuner._schedule(tasks, jobs, ex, None, said.append)
+    assert ex.peak == 2
+    submitted = [e for what, e in ex.events if what == "submit"]
+    assert [e for e in submitted if e[0] == "fine"] == [("fine", "big", None)]
+    assert ex.events.index(("done", ("run", "big", 0))) < ex.events.index(("submit", ("fine", "big", None)))
+    for i, task in enumerate(tasks):
+        t_finish = ex.events.index(("submit", ("finish", task.label, None)))
+        needs = [("run", task.label, r) for r in range(task.runs)] + ([("fine", "big", None)] if task is big else [])
+        assert all(ex.events.index(("done", n)) < t_finish for n in needs), task.label
+        assert results[i] == (task.label, [(task.label, r) for r in range(task.runs)])
+    # big's single run is the longest, taken first; its build and finish go ahead of the runs still waiting
+    runs = [e for e in submitted if e[0] == "run"]
+    assert runs[0] == ("run", "big", 0)
+    assert submitted.index(("finish", "big", None)) < submitted.index(runs[-1])
+    assert sorted(said) == ["big finished", "rob finished", "small finished"]

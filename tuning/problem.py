@@ -118,11 +118,11 @@ class DesignProblem:
     def _spec(self, member: int, derivatives: bool) -> KernelSpec:
         return self._specs[(self._structures[member], derivatives)]
 
-    def build(self) -> None:
+    def build(self, kinds=(True, False)) -> None:
         """Build (or load) the kernels of every structure in this process, so that worker processes find them
-        in the disk cache."""
+        in the disk cache: with and without sensitivities (``kinds``: which of the two, True with)."""
         for m in sorted(set(self._structures)):
-            for derivatives in (True, False):
+            for derivatives in kinds:
                 kernel(self._spec(m, derivatives), self.compiled)
                 if self.compiled and len(self.members) > 1:  # several members: they run in lanes
                     lanes.lane_kernel(self._spec(m, derivatives))

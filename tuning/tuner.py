@@ -11,10 +11,11 @@ within ``AGREE_RTOL`` of it. It also counts how many independent runs reached th
 within ``AGREE_RTOL``.
 
 Each independent run, its global phase and the local phase from its best point, is one task of the
-executor (``ehss_sym.executor``): the runs go to the workers side by side, each one serial inside
-(a CMA-ES population of 9-16 is too small a batch to split), and each is seeded by (seed, run)
-alone, so the answers are the same numbers on any number of workers. With one worker the runs go
-one after the other and the batches use the executor instead.
+executor (``ehss_sym.executor``), and so is each set's finish (polish, per-sample stage, checks and
+winner, once its runs are in: ``tune_many``): they go to the workers side by side, each one serial
+inside (a CMA-ES population of 9-16 is too small a batch to split), and each run is seeded by
+(seed, run) alone, so the answers are the same numbers on any number of workers. With one worker the
+runs and finishes go one after the other and the batches use the executor instead.
 
 Robust tuning (``members`` = the nominal plant plus the check set of ``tuning.uncertainty``) uses
 scenario exchange: the local phase starts with the nominal plant alone; after each solve every
@@ -31,6 +32,7 @@ import numpy as np
 
 from ehss_sym import lanes
 from ehss_sym.batch import batch_metrics, structure_groups
+from ehss_sym.executor import SerialExecutor
 from ehss_sym.gains import gains_dict, gains_from_vector
 from ehss_sym.margins import DesignMargins
 from ehss_sym.progress import PrintLog
@@ -264,34 +266,111 @@ def tune(label: str, space: SearchSpace, cfg, members, margins: DesignMargins, *
 
 
 def tune_many(tasks, executor=None, log=None) -> list[TuneResult]:
-    """Tune several gain sets: the independent runs of all of them are one executor map (longest
-    first, so two workers stay busy to the end), then each set's polish, checks and winner in turn.
-    BLAS is held to one thread: SciPy's SLSQP calls BLAS, whose rounding depends on its thread count
-    (measured: other gains with OPENBLAS_NUM_THREADS=1 and 2)."""
+    """Tune several gain sets. With several workers: the kernels of every set are built first (side by
+    side, the C compiles being independent, so no run compiles one twice), then every item of work goes
+    to the workers as soon as what it needs is done (``_schedule``): all sets' independent runs, the
+    per-sample stage's kernels (RK4 x PATH_SUBSTEPS) of a nominal set that may need them, and each set's
+    finish (``_finish``: polish, per-sample stage, checks, winner) once its runs are in. So a set's
+    finish overlaps the other sets' runs instead of following all of them in the parent: on the paper
+    scenario that had been 95 s of one core with the other idle (measured 2026-12-21, warm), and, cold,
+    about 75 s more building the x32 kernels there. With one
+    worker everything runs here in turn. Each item is serial inside and seeded by (seed, run) alone, so
+    the answers are the same numbers in any order, on any number of workers. BLAS is held to one thread:
+    SciPy's SLSQP calls BLAS, whose rounding depends on its thread count (measured: other gains with
+    OPENBLAS_NUM_THREADS=1 and 2)."""
     from threadpoolctl import threadpool_limits
 
     say = log or (lambda msg: None)
     jobs = [(t, j) for t, task in enumerate(tasks) for j in task.jobs()]
     with threadpool_limits(limits=1):
         if len(jobs) > 1 and getattr(executor, "workers", 1) > 1:
-            # runs in parallel, each one serial inside; the kernels are built first (side by side, the
-            # C compiles being independent), so the runs load them from the disk cache instead of
-            # compiling one twice
             executor.map(_prebuild, _build_items(tasks))
-            order = sorted(range(len(jobs)), key=lambda k: (-_job_weight(jobs[k][1]), k))
-            task_log = log if isinstance(log, PrintLog) else None
-            done = executor.map(run_job, [(jobs[k][1], task_log) for k in order])
-            outs = [None] * len(jobs)
-            for k, out in zip(order, done):
-                outs[k] = out
-        else:
-            outs = [run_job((j, say), executor) for _, j in jobs]
+            return _schedule(tasks, jobs, executor, log if isinstance(log, PrintLog) else None, say)
+        outs = [run_job((j, say), executor) for _, j in jobs]
         return [_finish(task, [o for (t, _), o in zip(jobs, outs) if t == i], executor, say)
                 for i, task in enumerate(tasks)]
 
 
+def _schedule(tasks, jobs, executor, task_log, say) -> list[TuneResult]:
+    """``tune_many`` on several workers: at most ``workers`` items at a time, the next one taken from the
+    x32 builds, then the finishes that are ready, then the runs (longest first). A nominal set's x32
+    kernels are built as soon as one of its runs ends with an answer inside the margins that is not
+    certified (only then can its finish run the per-sample stage: a set whose runs all certify, PD on
+    the paper scenario, never builds them). A set's finish is ready when its runs and that build are
+    done; it runs in a worker with the serial executor (its member batches in that worker) and hands
+    back its log lines when ``task_log`` cannot print them there."""
+    builds: list = []
+    runs = [("run", k) for k in sorted(range(len(jobs)), key=lambda k: (-_job_weight(jobs[k][1]), k))]
+    finishes: list = []
+    left = [sum(1 for t, _ in jobs if t == i) for i in range(len(tasks))]
+    unbuilt: set = set()
+    asked: set = set()
+    outs: list = [None] * len(jobs)
+    results: list = [None] * len(tasks)
+    running: dict = {}
+
+    def ready(i: int) -> None:
+        if left[i] == 0 and i not in unbuilt:
+            runs_of = [o for (t, _), o in zip(jobs, outs) if t == i]
+            finishes.append(("finish", (tasks[i], runs_of, task_log), i))
+
+    while builds or finishes or runs or running:
+        while len(running) < executor.workers and (builds or finishes or runs):
+            if builds:
+                kind, i = builds.pop(0)
+                arg = tasks[i]
+            elif finishes:
+                kind, arg, i = finishes.pop(0)
+            else:
+                kind, i = runs.pop(0)
+                arg = (jobs[i][1], task_log)
+            running[executor.submit(_work_item, (kind, arg))] = (kind, i)
+        for f in sorted(executor.wait_first(list(running)), key=lambda f: running[f]):
+            kind, i = running.pop(f)
+            out = f.result()
+            if kind == "run":
+                outs[i] = out
+                t, a = jobs[i][0], out[1]
+                if (a is not None and a.inside and not a.certificate.converged and not tasks[t].robust
+                        and tasks[t].compiled and t not in asked):
+                    asked.add(t)
+                    unbuilt.add(t)
+                    builds.append(("fine", t))
+                left[t] -= 1
+                ready(t)
+            elif kind == "fine":
+                unbuilt.discard(i)
+                ready(i)
+            else:
+                results[i], lines = out
+                for line in lines:
+                    say(line)
+    return results
+
+
+def _work_item(item):
+    """Executor task of ``_schedule``: ("run", (RunJob, log)) -> ``run_job``; ("fine", task) builds (or
+    loads) the task's per-sample-stage kernels; ("finish", (task, its runs' outputs, log)) ->
+    (``_finish``'s result, the log lines it could not print)."""
+    from threadpoolctl import threadpool_limits
+
+    kind, arg = item
+    if kind == "run":
+        return run_job(arg)
+    with threadpool_limits(limits=1):
+        if kind == "fine":  # the per-sample stage's kernels: with derivatives (the SQP) and metrics (its exact run)
+            fine = _fine_problem(arg, compiled=True)
+            fine.build(kinds=(True,))
+            exact_members(fine.cfg, arg.members[:1], arg.space.gains(np.full(arg.space.n, 0.5)), arg.margins)
+            return None
+        task, outs, log = arg
+        lines: list[str] = []
+        result = _finish(task, outs, SerialExecutor(), log or lines.append)
+        return result, lines
+
+
 def _job_weight(job: "RunJob") -> float:
-    """Rough cost of a run, for the order of the map only (never for a result)."""
+    """Rough cost of a run, for the order of ``_schedule`` only (never for a result)."""
     t = job.task
     n = len(t.members)
     return t.max_evals * (1 + min(n - 1, GLOBAL_STRESS)) + 50 * t.run_iter * min(n, 10) * t.space.n
@@ -429,7 +508,7 @@ def _path_answer(task: TuneTask, fine: DesignProblem, answers: list[Answer], a0:
                        path=pc)
     answers[answers.index(a0)] = Answer(a0.run, gains, cert, maes[0], status[0], True, active_members=[0],
                                         iterations=a0.iterations + r.iterations,
-                                        ks_gap=fine.ks_gap(fine.member_values(r.u, [0], False)),
+                                        ks_gap=fine.ks_gap(fine.member_values(r.u, [0])),
                                         substeps=fine.cfg.substeps)
 
 
@@ -494,8 +573,8 @@ class RunJob:
 def _build_items(tasks) -> list[tuple[str, TuneTask]]:
     """The kernels the tasks use, as items of ``_prebuild``: each task's two objective kernels, the batch
     kernels of each distinct loop once (sets of one controller share them), and for a robust set the
-    batch kernels of its trust check's member re-runs (``check_cfg``; built in the parent at the end
-    otherwise, one after the other)."""
+    batch kernels of its trust check's member re-runs (``check_cfg``; otherwise built by its finish at the
+    end, one after the other)."""
     items, seen = [], set()
     for t in tasks:
         items.append(("problem", t))
