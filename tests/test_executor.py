@@ -176,3 +176,25 @@ def test_dask_submit_and_wait_first(cluster):
     while len(done) < len(futures):
         done |= dask_ex.wait_first(set(futures) - done)
     assert sorted(f.result() for f in futures) == sorted(k * k for k in range(6))
+
+
+@pytest.mark.slow
+def test_tuning_on_dask_gives_the_serial_answers(cluster):
+    """``tuning.tuner.tune_many`` through Dask (runs and finishes as Dask tasks, ``_schedule``) against the
+    serial executor in this process: the same gains, certificates and MAEs of a short PD set (2 runs)."""
+    from ehss_sym.margins import DesignMargins
+    from tuning import tuner
+    from tuning.space import SearchSpace
+
+    sc = preset("paper").with_horizon(0.3)
+    space = SearchSpace.build("pd", ("Kp", "Kd"), [2.0, 0.06])
+
+    def task():
+        return tuner.TuneTask("tuned", space, loop_config(sc, "pd", "sampled", "rk", 4), (sc,), DesignMargins(), 2, 3,
+                              40, 20)
+
+    got = tuner.tune_many([task()], get_executor(scheduler=cluster))[0]
+    want = tuner.tune_many([task()], SerialExecutor())[0]
+    key = [(a.run, list(a.gains), a.mae_mm, a.certificate.optimality, a.certificate.reason) for a in want.answers]
+    assert [(a.run, list(a.gains), a.mae_mm, a.certificate.optimality, a.certificate.reason) for a in got.answers] == key
+    assert want.best is not None and list(got.best.gains) == list(want.best.gains) and got.agreement == want.agreement
