@@ -3,8 +3,8 @@
 ``get_executor(workers, scheduler)`` returns an object with ``map(fn, items) -> list`` (results in
 the order of ``items``), ``submit(fn, item) -> future`` and ``wait_first(futures) -> the done ones``
 (for work whose next tasks depend on what has finished: ``tuning.tuner.tune_many``) and ``workers``:
-local forked worker processes by default, a Dask distributed cluster when a scheduler address is given (``--scheduler tcp://HOST:PORT`` or
-``$EHSS_DASK_SCHEDULER``; Dask is the optional extra ``[dask]``).
+local forked worker processes by default, a Dask distributed cluster when a scheduler address is
+given (``--scheduler tcp://HOST:PORT`` or ``$EHSS_DASK_SCHEDULER``; Dask is the optional extra ``[dask]``).
 
 Callers chunk their work deterministically (a fixed chunk size, never one chunk per worker) and
 seed per task, so results never depend on who ran them or how many workers there were. ``fn`` must

@@ -273,8 +273,7 @@ def tune_many(tasks, executor=None, log=None) -> list[TuneResult]:
     finish (``_finish``: polish, per-sample stage, checks, winner) once its runs are in. So a set's
     finish overlaps the other sets' runs instead of following all of them in the parent: on the paper
     scenario that had been 95 s of one core with the other idle (measured 2026-12-21, warm), and, cold,
-    about 75 s more building the x32 kernels there. With one
-    worker everything runs here in turn. Each item is serial inside and seeded by (seed, run) alone, so
+    about 75 s more building the x32 kernels there. With one worker everything runs here in turn. Each item is serial inside and seeded by (seed, run) alone, so
     the answers are the same numbers in any order, on any number of workers. BLAS is held to one thread:
     SciPy's SLSQP calls BLAS, whose rounding depends on its thread count (measured: other gains with
     OPENBLAS_NUM_THREADS=1 and 2)."""
@@ -349,8 +348,8 @@ def _schedule(tasks, jobs, executor, task_log, say) -> list[TuneResult]:
 
 
 def _work_item(item):
-    """Executor task of ``_schedule``: ("run", (RunJob, log)) -> ``run_job``; ("fine", task) builds (or
-    loads) the task's per-sample-stage kernels; ("finish", (task, its runs' outputs, log)) ->
+    """Executor task of ``_schedule``: ("run", (RunJob, log)) -> ``run_job``; ("fine", task) -> ``_prebuild``
+    of the task's per-sample-stage kernels; ("finish", (task, its runs' outputs, log)) ->
     (``_finish``'s result, the log lines it could not print)."""
     from threadpoolctl import threadpool_limits
 
@@ -358,11 +357,8 @@ def _work_item(item):
     if kind == "run":
         return run_job(arg)
     with threadpool_limits(limits=1):
-        if kind == "fine":  # the per-sample stage's kernels: with derivatives (the SQP) and metrics (its exact run)
-            fine = _fine_problem(arg, compiled=True)
-            fine.build(kinds=(True,))
-            exact_members(fine.cfg, arg.members[:1], arg.space.gains(np.full(arg.space.n, 0.5)), arg.margins)
-            return None
+        if kind == "fine":
+            return _prebuild(item)
         task, outs, log = arg
         lines: list[str] = []
         result = _finish(task, outs, SerialExecutor(), log or lines.append)
@@ -589,10 +585,16 @@ def _build_items(tasks) -> list[tuple[str, TuneTask]]:
 
 
 def _prebuild(item: tuple[str, TuneTask]) -> None:
-    """Executor task: build (or load) one item of ``_build_items`` into the disk cache."""
+    """Executor task: build (or load) one item of ``_build_items`` into the disk cache, or ("fine", task):
+    the per-sample stage's kernels of ``_schedule`` (with derivatives for the SQP, metrics for its exact run)."""
     what, t = item
     if what == "problem":
         DesignProblem(t.space, t.cfg, t.members, t.margins, t.ks_rho, t.compiled).build()
+        return
+    if what == "fine":
+        fine = _fine_problem(t, compiled=True)
+        fine.build(kinds=(True,))
+        exact_members(fine.cfg, t.members[:1], t.space.gains(np.full(t.space.n, 0.5)), t.margins)
         return
     u = np.full((lanes.LANES, t.space.n), 0.5)  # one block of lanes: the lane kernels are built too
     firsts = [idx[0] + 1 for idx in structure_groups(t.members[1:])]  # one member of each structure
