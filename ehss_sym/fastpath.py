@@ -25,7 +25,8 @@ Kernels (``kind``):
   aggregate and the hard maximum of each of the 8 path quantities of ``KS_NAMES``, streamed as
   log-sum-exp with a running max so nothing overflows), ``dJ``, ``dc``, ``dks`` = d/dg[sens].
   Its shared object also exports ``{label}_path`` (``path_kernel``): the same fold, writing y, P1, P2
-  and their sensitivities after every sample (the per-sample constraints of ``tuning.local.path_sqp``).
+  and their sensitivities after every sample (the per-sample constraints of ``tuning.local.path_sqp``),
+  then the same outputs.
 - ``metrics``: Z = (X, sum sqrt(e^2 + eps^2), sum |e|, valid samples, alive, stop reason,
   extremes of y, P1, P2 over the valid samples, max |i|). Output ``stats`` (see ``METRIC_NAMES``):
   what ``ehss_sym.batch`` needs to give MAE and status as ``simulate`` does (R8), with no trajectory.
@@ -854,7 +855,7 @@ CASADI_SYMBOL_EXPORT int {name}(const casadi_real** arg, casadi_real** res, casa
 }}
 """)
     if spec.kind == "objective":
-        lines.append(_path_driver(spec, name, nz, nin, init_c, p_decl, p_arg, sp_in, name_in))
+        lines.append(_path_driver(spec, name, nz, nin, nout, init_c, p_decl, p_arg, p_fin, sp_in, name_in))
     return "\n".join(lines)
 
 
@@ -869,29 +870,32 @@ def path_rows(spec: KernelSpec) -> list[int]:
     return [r + nz * j for j in range(1 + len(spec.sens)) for r in PATH_STATES]
 
 
-def _path_driver(spec: KernelSpec, name: str, nz: int, nin: int, init_c: str, p_decl: str, p_arg: str,
-                 sp_in: str, name_in: str) -> str:
+def _path_driver(spec: KernelSpec, name: str, nz: int, nin: int, nout: int, init_c: str, p_decl: str,
+                 p_arg: str, p_fin: str, sp_in: str, name_in: str) -> str:
     """C of ``{name}_path``: the same fold over the N samples, writing ``path_rows`` of Z after each one
-    (no early exit: the trajectory of ``fold_step.mapaccum``, the virtual machine's ``path_kernel``)."""
+    (no early exit: the trajectory of ``fold_step.mapaccum``, the virtual machine's ``path_kernel``), then
+    the kernel's own outputs from the last Z (``{name}_finish``, as the main entry)."""
     rows = path_rows(spec)
     N = spec.cfg.n_samples
     return f"""
-/* ---- path trajectory of {name}: rows {len(rows)} of Z after each of the {N} samples ---- */
+/* ---- path trajectory of {name}: rows {len(rows)} of Z after each of the {N} samples, then its outputs ---- */
 static const casadi_int {name}_path_rows[{len(rows)}] = {{{', '.join(str(r) for r in rows)}}};
 static const casadi_int {name}_sp_path[3] = {{{len(rows)}, {N}, 1}};
 CASADI_SYMBOL_EXPORT casadi_int {name}_path_n_in(void) {{ return {nin}; }}
-CASADI_SYMBOL_EXPORT casadi_int {name}_path_n_out(void) {{ return 1; }}
+CASADI_SYMBOL_EXPORT casadi_int {name}_path_n_out(void) {{ return {1 + nout}; }}
 CASADI_SYMBOL_EXPORT const char* {name}_path_name_in(casadi_int i) {{ return {name_in}; }}
-CASADI_SYMBOL_EXPORT const char* {name}_path_name_out(casadi_int i) {{ return i == 0 ? "Z" : 0; }}
+CASADI_SYMBOL_EXPORT const char* {name}_path_name_out(casadi_int i) {{ return i == 0 ? "Z" : {name}_name_out(i - 1); }}
 CASADI_SYMBOL_EXPORT const casadi_int* {name}_path_sparsity_in(casadi_int i) {{ return {sp_in}; }}
-CASADI_SYMBOL_EXPORT const casadi_int* {name}_path_sparsity_out(casadi_int i) {{ return i == 0 ? {name}_sp_path : 0; }}
+CASADI_SYMBOL_EXPORT const casadi_int* {name}_path_sparsity_out(casadi_int i) {{ return i == 0 ? {name}_sp_path : {name}_sparsity_out(i - 1); }}
 CASADI_SYMBOL_EXPORT int {name}_path_work(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw, casadi_int* sz_w) {{
-  return {name}_work(sz_arg, sz_res, sz_iw, sz_w);
+  int ret = {name}_work(sz_arg, sz_res, sz_iw, sz_w);
+  if (sz_res) *sz_res += 1;
+  return ret;
 }}
 CASADI_SYMBOL_EXPORT int {name}_path(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {{
   const casadi_real* g = arg[0];
 {p_decl}  const casadi_real** a = arg + {nin};
-  casadi_real** r = res + 1;
+  casadi_real** r = res + {1 + nout};
   casadi_real *za = w, *zb = w + {nz}, *tk = w + {2 * nz}, *ws = w + {2 * nz + 2}, *tmp, *out = res[0];
   casadi_int k, j;
 {init_c}
@@ -902,14 +906,17 @@ CASADI_SYMBOL_EXPORT int {name}_path(const casadi_real** arg, casadi_real** res,
     tmp = za; za = zb; zb = tmp;
     if (out) for (j = 0; j < {len(rows)}; ++j) out[k * {len(rows)} + j] = za[{name}_path_rows[j]];
   }}
-  return 0;
+  a[0] = za; a[1] = g;{p_fin}
+  for (k = 0; k < {nout}; ++k) r[k] = res[1 + k];
+  return {name}_finish(a, r, iw, ws, 0);
 }}
 """
 
 
 def path_kernel(spec: KernelSpec, compiled: bool = True) -> ca.Function:
-    """``(g[, p]) -> Z[path_rows, 1..N]``: y, P1, P2 and their sensitivities after every sample, from the
-    objective kernel's own fold (``DesignProblem.path_values``). Compiled: the ``{label}_path`` entry of the
+    """``(g[, p]) -> Z[path_rows, 1..N]`` and the kernel's own outputs (J, ks, ... as ``kernel``): y, P1, P2
+    and their sensitivities after every sample, from the objective kernel's own fold
+    (``DesignProblem.path_point``), so one run gives both. Compiled: the ``{label}_path`` entry of the
     kernel's shared object (no compile of its own); else ``fold_step.mapaccum`` in the virtual machine, the
     same numbers (measured bit for bit on RK4 x16: 0.04 s against 0.53 s for an ADRC run with 8 gains)."""
     return _path_kernel(spec.structure(), compiled)
@@ -929,12 +936,14 @@ def _path_kernel(spec: KernelSpec, compiled: bool) -> ca.Function:
                 STATS.fallbacks += 1
                 _say_once(f"path-{spec.label}", f"loading the path trajectory of {spec.label} failed "
                                                 f"({str(exc)[:200]}); using CasADi's virtual machine")
-    step, _, init = kernel_functions(spec)
+    step, finish, init = kernel_functions(spec)
     ins = [ca.MX.sym("g", step.size1_in(3))] + ([ca.MX.sym("p", step.size1_in(4))] if spec.param_input else [])
     Z0 = init(ins[1]) if spec.param_input else ca.DM(init)
     tk = ca.DM(sample_times(spec.cfg)[:-1]).T
     Z = step.mapaccum("path", spec.cfg.n_samples)(Z0, tk, ca.DM(reference_samples(spec)).T, *ins)
-    return ca.Function(f"{spec.label}_path", ins, [Z[path_rows(spec), :]], ["g", "p"][:len(ins)], ["Z"])
+    outs = finish(Z[:, -1], *ins)
+    return ca.Function(f"{spec.label}_path", ins, [Z[path_rows(spec), :]] + list(outs), ["g", "p"][:len(ins)],
+                       ["Z"] + finish.name_out())
 
 
 def kernel(spec: KernelSpec, compiled: bool = True) -> ca.Function:

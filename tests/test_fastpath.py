@@ -328,12 +328,18 @@ def test_compiled_param_input_adrc_objective_matches_the_vm():
 def test_path_kernel_is_the_closed_loop_trajectory_and_compiled_gives_the_vms_bits(controller, g, sens):
     """``path_kernel`` (the per-sample rows of ``DesignProblem.path_values``) over 0.1 s on the perturbed plant:
     its value rows are y, P1, P2 of the plain closed_loop trajectory (no kernel involved) to 1e-12, its
-    sensitivity rows central differences of that trajectory, and the compiled entry of the kernel's shared
-    object gives the virtual machine's bits."""
+    sensitivity rows central differences of that trajectory, its other outputs the objective kernel's own (J,
+    ks, their gradients) bit for bit, and the compiled entry of the kernel's shared object gives the virtual
+    machine's bits."""
     sc = member(0.1).with_horizon(0.1)
     sp = KernelSpec(sc, loop_config(sc, controller, "sampled", "rk", 4), "objective", sens, param_input=True)
     p = parameter_vector(sc)
-    vm = np.array(fastpath.path_kernel(sp, compiled=False)(g, p))
+    vm_out = fastpath.path_kernel(sp, compiled=False)(g=g, p=p)
+    vm = np.array(vm_out["Z"])
+    whole = fastpath.kernel(sp, compiled=False)(g=g, p=p)
+    assert set(vm_out) == {"Z"} | set(whole)
+    for name in whole:
+        assert np.array_equal(np.array(vm_out[name]), np.array(whole[name])), name
     ns, N = len(sens), sc.n_samples
     assert vm.shape == (3 * (1 + ns), N)
 
@@ -352,7 +358,12 @@ def test_path_kernel_is_the_closed_loop_trajectory_and_compiled_gives_the_vms_bi
     if HAVE_CC:
         comp = fastpath.path_kernel(sp)
         assert comp.class_name() == "External"
-        assert np.array_equal(np.array(comp(g, p)), vm)
+        got = comp(g=g, p=p)
+        assert np.array_equal(np.array(got["Z"]), vm)
+        main = fastpath.kernel(sp)(g=g, p=p)
+        for name in whole:
+            assert np.array_equal(np.array(got[name]), np.array(main[name])), name
+            assert np.array_equal(np.array(got[name]), np.array(whole[name])), name
 
 
 # ------------------------------------------------------------- substeps chosen per sample (adaptive)

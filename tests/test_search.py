@@ -228,6 +228,9 @@ class _PathShape:
     class cfg:
         Ts = 1e-3
 
+    def path_point(self, u, member=0):
+        return (self.member_values(u, [member]), *self.path_values(u, member))
+
 
 class TwoSampleProblem(_PathShape):
     """J = u0 + u1 with two path samples of y_max: c_1 = 0.5 - u0, c_2 = 0.5 - u1 (solved as c + BACKOFF <= 0),

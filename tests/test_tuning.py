@@ -635,3 +635,56 @@ def test_schedule_finishes_a_set_once_its_runs_and_build_are_done_and_before_wai
     assert runs[0] == ("run", "big", 0)
     assert submitted.index(("finish", "big", None)) < submitted.index(runs[-1])
     assert sorted(said) == ["big finished", "rob finished", "small finished"]
+
+
+def test_a_wider_set_of_differentiated_gains_changes_no_value_or_free_derivative():
+    """``DesignProblem.sens_gains``: with b0 differentiated too (the kernel ADRC ``tuned`` shares with ``tuned_b0``),
+    J, c, the per-sample constraints and their derivatives in the seven free gains equal those of the kernel
+    without b0's column bit for bit; and central differences of J in b0 (values only) give the extra column
+    the wide kernel carries. ``TuneTask.problem`` widens only nominal sets with more than 3 free gains."""
+    from dataclasses import replace
+
+    from tuning import tuner
+
+    sc = Scenario(horizon=0.2)
+    cfg = loop_config(sc, "adrc", "sampled", "rk", 2)
+    paper = gains_vector(default_gains("adrc"))
+    free = GAIN_NAMES["adrc"][1:]
+    space = SearchSpace.build("adrc", free, paper)
+    narrow = DesignProblem(space, cfg, (sc,), DesignMargins())
+    wide = DesignProblem(space, cfg, (sc,), DesignMargins(), sens_gains=GAIN_NAMES["adrc"])
+    assert narrow._spec(0, True) != wide._spec(0, True)
+    gains = [1.0, 193.354, 12.6758, 11.5441, 20.1111, 0.339851, 288994.0, 2115.59]
+    u = np.array(space.unit(gains))
+    a, b = narrow.member_values(u), wide.member_values(u)
+    for name in ("J", "dJ", "c", "dc", "qmax", "ks"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    for x, y in zip(narrow.path_values(u), wide.path_values(u)):
+        np.testing.assert_array_equal(x, y)
+    both_at_once = wide.path_point(u)  # one run of the fold: member_values and path_values, the same bits
+    for name in ("J", "dJ", "c", "dc", "qmax", "ks"):
+        np.testing.assert_array_equal(getattr(both_at_once[0], name), getattr(a, name), err_msg=name)
+    for x, y in zip(both_at_once[1:], wide.path_values(u)):
+        np.testing.assert_array_equal(x, y)
+    # the wide kernel's b0 column (column 0, d/d b0 in gain units) against central differences in b0
+    both = SearchSpace.build("adrc", GAIN_NAMES["adrc"], paper)
+    full = DesignProblem(both, cfg, (sc,), DesignMargins())
+    assert full._spec(0, True) == wide._spec(0, True)
+    w = np.array(both.unit(gains))
+    d_b0 = full.member_values(w).dJ[0][0]
+    h = 1e-6
+    e = np.zeros(both.n)
+    e[0] = h
+    fd = (full.member_values(w + e, derivatives=False).J[0] - full.member_values(w - e, derivatives=False).J[0]) / (2 * h)
+    assert d_b0 == pytest.approx(fd, rel=1e-5)
+    task = tuner.TuneTask("tuned", space, cfg, (sc,), DesignMargins(), 1, 0, 10, 10)
+    assert task.problem().sens_gains == GAIN_NAMES["adrc"]
+    with_b0 = replace(task, label="tuned_b0", space=both)
+    assert task.problem()._specs == with_b0.problem()._specs  # one kernel for both sets, built once
+    assert [k for k, _ in tuner._build_items([task, with_b0])] == ["problem", "batch"]
+    assert replace(task, members=(sc, sc)).problem().sens_gains is None
+    pd = tuner.TuneTask("tuned", SearchSpace.build("pd", ("Kp", "Kd"), [2.0, 0.06]), loop_config(sc, "pd"), (sc,),
+                        DesignMargins(), 1, 0, 10, 10)
+    assert pd.problem().sens_gains is None
+    with pytest.raises(ValueError, match="missing b0"):
+        DesignProblem(both, cfg, (sc,), DesignMargins(), sens_gains=free)._spec(0, True)

@@ -249,7 +249,7 @@ def local_solve(problem: DesignProblem, u0, members=(0,), max_iter: int = 150, k
         cert.reason = "iteration limit"
     if not cert.converged and cert.feasibility <= FEAS_TOL and kind == "single":
         cert.probe = descent_probe(problem, u, members[0])
-        if hasattr(problem, "path_values"):  # a DesignProblem (the tests' stand-in problems have no path)
+        if hasattr(problem, "path_point"):  # a DesignProblem (the tests' stand-in problems have no path)
             cert.path = path_certificate(problem, u, members[0])
     return LocalResult(u, v, total, memo.count, message, cert)
 
@@ -329,8 +329,7 @@ def path_certificate(problem: DesignProblem, u, member: int = 0, tolerance: floa
     largest ones with their sample time, ``feasibility`` the largest c_k + BACKOFF. It is the certificate of
     a point that ``path_sqp`` solved on these constraints (``tuning.tuner._path_polish``), not of a KS answer."""
     u = np.asarray(u, float)
-    v = problem.member_values(u, [member])
-    c, dc = problem.path_values(u, member)
+    v, c, dc = problem.path_point(u, member)
     return _path_kkt(problem, u, v, c, dc, tolerance)
 
 
@@ -567,9 +566,7 @@ def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_S
     rows6 = _current_rows(problem)
 
     def evaluate(x):
-        v = problem.member_values(x, [member])
-        c, dc = problem.path_values(x, member)
-        return v, c, dc
+        return problem.path_point(x, member)
 
     def linear(v, c, dc, sel):
         A = [dc[r, k] for r, k in sel] + [v.dc[0, j] for j in rows6]

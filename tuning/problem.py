@@ -89,6 +89,10 @@ class DesignProblem:
     compiled: bool = True
     executor: object = None
     """Evaluates the members in parallel when given (``ehss_sym.executor``); results do not depend on it."""
+    sens_gains: tuple[str, ...] | None = None
+    """Gains the kernels differentiate, a superset of ``space.free`` (None: the free gains). The values and
+    the free gains' derivatives do not depend on it, bit for bit; a wider set lets problems that differ only
+    in which gains are free share one compiled kernel (``tuning.tuner.TuneTask.problem``)."""
 
     @cached_property
     def active_rows(self) -> np.ndarray:
@@ -110,10 +114,24 @@ class DesignProblem:
         """(first member of a structure, with derivatives) -> the objective kernel of that structure with
         sensitivities in the free gains (True), or without any (False)."""
         names = GAIN_NAMES[self.cfg.controller]
-        sens = tuple(names.index(n) for n in self.space.free)
+        sens = tuple(names.index(n) for n in self._sens_names)
         return {(m, d): KernelSpec(self.members[m], member_config(self.cfg, self.members[m]), "objective",
                                    sens if d else (), param_input=True, ks_rho=self.ks_rho).structure()
                 for m in set(self._structures) for d in (True, False)}
+
+    @cached_property
+    def _sens_names(self) -> tuple[str, ...]:
+        if self.sens_gains is None:
+            return tuple(self.space.free)
+        missing = [n for n in self.space.free if n not in self.sens_gains]
+        if missing:
+            raise ValueError(f"sens_gains must include every free gain; missing {', '.join(missing)}")
+        return tuple(self.sens_gains)
+
+    @cached_property
+    def _columns(self) -> np.ndarray:
+        """Columns of the kernels' sensitivities that belong to the free gains, in ``space.free`` order."""
+        return np.array([self._sens_names.index(n) for n in self.space.free], int)
 
     def _spec(self, member: int, derivatives: bool) -> KernelSpec:
         return self._specs[(self._structures[member], derivatives)]
@@ -178,9 +196,13 @@ class DesignProblem:
         SLSQP line search needs at its trial points."""
         which = range(len(self.members)) if which is None else which
         g, dg_du = self._gains(u)
+        return self._values(list(which), self._outputs(g, list(which), derivatives), dg_du, derivatives)
+
+    def _values(self, which: list[int], outs: list[dict], dg_du, derivatives: bool) -> Values:
+        """``Values`` of the members ``which`` from their kernel outputs ``outs`` (chained to u by ``dg_du``)."""
         rows = self.active_rows
         J, dJ, c, dc, qmax, ks = [], [], [], [], [], []
-        for m, out in zip(which, self._outputs(g, list(which), derivatives)):
+        for m, out in zip(which, outs):
             # a trial point where the loop blows up gives inf/NaN here: Values.finite says so, no warning
             with np.errstate(over="ignore", invalid="ignore"):
                 k = np.array(out["ks"]).ravel()
@@ -191,8 +213,9 @@ class DesignProblem:
                 qmax.append(np.array(out["qmax"]).ravel())
                 ks.append(k)
                 if derivatives:
-                    dJ.append(np.array(out["dJ"]).ravel() * dg_du)
-                    dc.append((np.array(out["dks"]).reshape(8, -1) * dg_du / scale[:, None])[rows])
+                    cols = self._columns
+                    dJ.append(np.array(out["dJ"]).ravel()[cols] * dg_du)
+                    dc.append((np.array(out["dks"]).reshape(8, -1)[:, cols] * dg_du / scale[:, None])[rows])
         d = (np.array(dJ), np.array(dc)) if derivatives else (None, None)
         return Values(np.array(J), d[0], np.array(c), d[1], np.array(qmax), np.array(ks))
 
@@ -203,17 +226,26 @@ class DesignProblem:
         ``c``), each sample its own constraint c_k = q_k - bound <= 0. From the trajectory of the objective
         kernel's own fold with its forward sensitivities (``ehss_sym.fastpath.path_kernel``): the same
         discretisation as ``member_values``, whose KS aggregates and hard maxima summarise these rows."""
+        return self.path_point(u, member)[1:]
+
+    def path_point(self, u, member: int = 0) -> tuple[Values, np.ndarray, np.ndarray]:
+        """``member_values(u, [member])`` and ``path_values(u, member)`` from one run of the kernel's fold (the
+        same numbers bit for bit; the per-sample stage needs both at every point, and one run of RK4 x32 with
+        8 gains' sensitivities is about 0.1 s)."""
         spec = self._spec(member, True)
         g, dg_du = self._gains(u)
-        Z = np.array(path_kernel(spec, self.compiled)(g, self._params[member]))
+        out = path_kernel(spec, self.compiled)(g=g, p=self._params[member])
+        Z = np.array(out["Z"])
         # (values, then each gain's sensitivity) x (y, P1, P2) x N
         B = Z.reshape(1 + len(spec.sens), len(PATH_STATES), -1)
         par = self.members[member].params
         q = np.array(ks_quantities(B[0, 0], B[0, 1], B[0, 2], 0.0, par.stroke, par.Ps, par.Pr)[:6])
         # the quantities are affine in (y, P1, P2): their derivatives are the same maps without the offset Pr
-        dq = np.array(ks_quantities(B[1:, 0], B[1:, 1], B[1:, 2], 0.0, par.stroke, par.Ps - par.Pr, 0.0)[:6])
+        S = B[1 + self._columns]
+        dq = np.array(ks_quantities(S[:, 0], S[:, 1], S[:, 2], 0.0, par.stroke, par.Ps - par.Pr, 0.0)[:6])
         c = q - self._bounds[member][:6, None]
-        return c, np.transpose(dq, (0, 2, 1)) * dg_du
+        v = self._values([member], [{k: np.array(out[k]) for k in ("J", "dJ", "ks", "dks", "qmax")}], dg_du, True)
+        return v, c, np.transpose(dq, (0, 2, 1)) * dg_du
 
     def ks_gap(self, values: Values) -> float:
         """Largest KS over-estimate (KS - hard max) over members and constrained quantities."""

@@ -33,7 +33,7 @@ import numpy as np
 from ehss_sym import lanes
 from ehss_sym.batch import batch_metrics, structure_groups
 from ehss_sym.executor import SerialExecutor
-from ehss_sym.gains import gains_dict, gains_from_vector
+from ehss_sym.gains import GAIN_NAMES, gains_dict, gains_from_vector
 from ehss_sym.margins import DesignMargins
 from ehss_sym.progress import PrintLog
 from ehss_sym.simulation import simulate
@@ -64,6 +64,9 @@ PATH_RESERVE = 100
 Measured on the paper scenario's ADRC ``tuned`` (seed 0): run 3's answer ends the local phase after 400 of
 its 600; with the polish taking all 200 left (KS residual 4.3e-3 -> 7.7e-4, the MAE unchanged at 102.5869 mm)
 the per-sample stage on RK4 x32 had 15 and stopped at KKT 3.4e-4, not certified."""
+SHARED_SENS_FREE = 3
+"""A nominal set with more free gains than this differentiates all its controller's gains (``TuneTask.problem``):
+the number above which ``ehss_sym.fastpath.KernelSpec``'s ``auto`` method takes the plant-Jacobian sensitivities."""
 PATH_FLAG = 1e-3
 """A winner whose tuning discretisation's y, P1 or P2 differs from CVODES's by more than this (normalised by the
 stroke or by Ps - Pr, at any sample; ``path_deviation``) is flagged. Not rejected: the trust check's CVODES run
@@ -255,6 +258,20 @@ class TuneTask:
     def jobs(self) -> list["RunJob"]:
         return [RunJob(self, r) for r in range(self.runs)]
 
+    def problem(self, cfg=None, members=None, executor=None, compiled: bool | None = None) -> DesignProblem:
+        """The set's ``DesignProblem`` on ``cfg`` (default the tuner's loop) over ``members`` (default all),
+        on compiled kernels or the virtual machine as ``compiled`` says (default the set's ``compiled``).
+
+        A nominal set with more than SHARED_SENS_FREE free gains has kernels that differentiate every gain of
+        its controller, so ADRC ``tuned`` and ``tuned_b0`` share them (one RK4 x32 gradient kernel is 40 s of
+        gcc here). With the plant-Jacobian sensitivities an extra direction costs next to nothing: measured on
+        RK4 x32, 98.7 ms a call with b0's column against 104.2 ms without, the other columns equal bit for bit."""
+        members = self.members if members is None else members
+        wide = not self.robust and self.space.n > SHARED_SENS_FREE
+        return DesignProblem(self.space, self.cfg if cfg is None else cfg, members, self.margins, self.ks_rho,
+                             self.compiled if compiled is None else compiled, executor,
+                             GAIN_NAMES[self.cfg.controller] if wide else None)
+
 
 def tune(label: str, space: SearchSpace, cfg, members, margins: DesignMargins, *, runs: int, seed: int,
          max_evals: int, max_iter: int, objective: str = "single", global_members=None, compiled: bool = True,
@@ -273,8 +290,9 @@ def tune_many(tasks, executor=None, log=None) -> list[TuneResult]:
     finish (``_finish``: polish, per-sample stage, checks, winner) once its runs are in. So a set's
     finish overlaps the other sets' runs instead of following all of them in the parent: on the paper
     scenario that had been 95 s of one core with the other idle (measured 2026-12-21, warm), and, cold,
-    about 75 s more building the x32 kernels there. With one worker everything runs here in turn. Each item is serial inside and seeded by (seed, run) alone, so
-    the answers are the same numbers in any order, on any number of workers. BLAS is held to one thread:
+    about 75 s more building the x32 kernels there. With one worker everything runs here in turn. Each item
+    is serial inside and seeded by (seed, run) alone, so the answers are the same numbers in any order, on
+    any number of workers. BLAS is held to one thread:
     SciPy's SLSQP calls BLAS, whose rounding depends on its thread count (measured: other gains with
     OPENBLAS_NUM_THREADS=1 and 2)."""
     from threadpoolctl import threadpool_limits
@@ -366,10 +384,13 @@ def _work_item(item):
 
 
 def _job_weight(job: "RunJob") -> float:
-    """Rough cost of a run, for the order of ``_schedule`` only (never for a result)."""
+    """Rough cost of a run, for the order of ``_schedule`` only (never for a result): its simulations and
+    local iterations, and for a nominal set a share of its finish's (the iterations its runs leave to the
+    polish and the per-sample stage), which can only start after the set's last run."""
     t = job.task
     n = len(t.members)
-    return t.max_evals * (1 + min(n - 1, GLOBAL_STRESS)) + 50 * t.run_iter * min(n, 10) * t.space.n
+    finish = 0 if t.robust else 50 * (t.max_iter - t.run_iter) * t.space.n / t.runs
+    return t.max_evals * (1 + min(n - 1, GLOBAL_STRESS)) + 50 * t.run_iter * min(n, 10) * t.space.n + finish
 
 
 def _finish(task: TuneTask, outs, executor, say) -> TuneResult:
@@ -382,7 +403,7 @@ def _finish(task: TuneTask, outs, executor, say) -> TuneResult:
     granted = [g for g, _, _ in outs]
     answers = [a for _, a, _ in outs if a is not None]
     busy = sum(sec for _, _, sec in outs)
-    problem = DesignProblem(space, cfg, members, margins, task.ks_rho, compiled, executor if robust else None)
+    problem = task.problem(executor=executor if robust else None)
     if not robust and answers and not any(a.inside and a.certificate.converged for a in answers):
         inside = sorted((a for a in answers if a.inside), key=lambda a: a.score)
         left = max_iter - inside[0].iterations - PATH_RESERVE if inside else 0
@@ -421,8 +442,7 @@ def _finish(task: TuneTask, outs, executor, say) -> TuneResult:
 
 def _fine_problem(task: TuneTask, compiled: bool) -> DesignProblem:
     """The nominal plant's problem of ``task`` on RK4 x PATH_SUBSTEPS (the per-sample stage's loop)."""
-    return DesignProblem(task.space, replace(task.cfg, substeps=PATH_SUBSTEPS), task.members[:1], task.margins,
-                         task.ks_rho, compiled)
+    return task.problem(replace(task.cfg, substeps=PATH_SUBSTEPS), task.members[:1], compiled=compiled)
 
 
 def resolved_check(task: TuneTask, a: Answer) -> list[str]:
@@ -567,13 +587,16 @@ class RunJob:
 
 
 def _build_items(tasks) -> list[tuple[str, TuneTask]]:
-    """The kernels the tasks use, as items of ``_prebuild``: each task's two objective kernels, the batch
-    kernels of each distinct loop once (sets of one controller share them), and for a robust set the
-    batch kernels of its trust check's member re-runs (``check_cfg``; otherwise built by its finish at the
-    end, one after the other)."""
+    """The kernels the tasks use, as items of ``_prebuild``: each task's two objective kernels (once for sets
+    that share them, as ADRC ``tuned`` and ``tuned_b0`` do), the batch kernels of each distinct loop once
+    (sets of one controller share them), and for a robust set the batch kernels of its trust check's member
+    re-runs (``check_cfg``; otherwise built by its finish at the end, one after the other)."""
     items, seen = [], set()
     for t in tasks:
-        items.append(("problem", t))
+        specs = frozenset(t.problem()._specs.values())
+        if specs not in seen:
+            seen.add(specs)
+            items.append(("problem", t))
         key = (t.cfg, t.robust)
         if key not in seen:
             seen.add(key)
@@ -589,7 +612,7 @@ def _prebuild(item: tuple[str, TuneTask]) -> None:
     the per-sample stage's kernels of ``_schedule`` (with derivatives for the SQP, metrics for its exact run)."""
     what, t = item
     if what == "problem":
-        DesignProblem(t.space, t.cfg, t.members, t.margins, t.ks_rho, t.compiled).build()
+        t.problem().build()
         return
     if what == "fine":
         fine = _fine_problem(t, compiled=True)
@@ -631,8 +654,7 @@ def run_job(item, executor=None) -> tuple[GlobalRun, "Answer | None", float]:
             f"best {g.best_fitness:.4f} mm ({'feasible' if g.feasible else 'infeasible'}), CMA-ES stop: {g.stop}")
         if not g.feasible:
             return g, None, time.perf_counter() - t0
-        problem = DesignProblem(t.space, t.cfg, t.members, t.margins, t.ks_rho, t.compiled,
-                                executor if t.robust else None)
+        problem = t.problem(executor=executor if t.robust else None)
         a = _refine(problem, g, t.members, t.margins, t.run_iter, t.objective, t.compiled, executor, say, label)
     return g, a, time.perf_counter() - t0
 
