@@ -86,6 +86,8 @@ KS_CUTOFF = 60.0
 KS_RHO = 200.0
 """Default KS sharpness: KS - max q <= log(5000)/200 = 0.043 on a 5 s run at 1 kHz."""
 SENS_METHODS: tuple[str, ...] = ("auto", "forward", "plant_jacobian")
+JACOBIAN_ABOVE = 3
+"""``auto`` takes the plant-Jacobian sensitivities for more gains than this (``KernelSpec.sens_method``)."""
 CONSTRAINT_NAMES: tuple[str, ...] = ("y_max", "y_min", "P1_max", "P1_min", "P2_max", "P2_min")
 EARLY_EXIT = True
 """Compiled ``metrics`` kernels (fixed or adaptive substeps) stop stepping a run once it has stopped and its plant
@@ -373,7 +375,7 @@ class KernelSpec:
     def resolved_method(self) -> str:
         if self.sens_method != "auto":
             return self.sens_method
-        return "plant_jacobian" if self.cfg.mode == "sampled" and len(self.sens) > 3 else "forward"
+        return "plant_jacobian" if self.cfg.mode == "sampled" and len(self.sens) > JACOBIAN_ABOVE else "forward"
 
     @property
     def label(self) -> str:

@@ -518,7 +518,8 @@ def test_path_polish_replaces_the_best_uncertified_answer_only_when_its_exact_ru
         seen["budget"], seen["substeps"] = max_iter, problem.cfg.substeps
         if case == "first infeasible" and len(starts) == 1:
             return PathSQP(np.asarray(u0), 102.7, 0, 1e-2, "infeasible start")
-        return PathSQP(np.array([0.31, 0.4]), 102.5, 7, 1e-6, "converged")
+        u = np.array([0.31, 0.4])
+        return PathSQP(u, 102.5, 7, 1e-6, "converged", values=problem.member_values(u, [0]))
 
     pc = {"optimality": 3e-6, "below_tolerance": True, "feasibility": 1e-7,
           "multipliers": [{"constraint": "y_max", "t_s": 0.005, "multiplier": 2.0, "slack": 0.0}]}

@@ -508,6 +508,8 @@ class PathSQP:
     reason: str
     violation: float = 0.0
     """Largest c_k + BACKOFF at the point (normalised; an ``infeasible start`` has it above FEAS_TOL)."""
+    values: Values | None = None
+    """``DesignProblem.member_values`` at the point (the SQP's last evaluation there)."""
 
 
 def _peak_rows(c: np.ndarray) -> list[tuple[int, int]]:
@@ -577,13 +579,13 @@ def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_S
     kkt, lam = _path_multipliers(problem, u, v, c, dc)
     worst = _path_worst(problem, v, c)
     if not np.isfinite(kkt) or not worst <= FEAS_TOL:
-        return PathSQP(u, float(v.J[0]), 0, kkt, "infeasible start", worst)
+        return PathSQP(u, float(v.J[0]), 0, kkt, "infeasible start", worst, v)
     H, mu, it = 1e4 * np.eye(n), 0.0, 0
     while it < max_iter:
         if kkt <= tolerance:
-            return PathSQP(u, float(v.J[0]), it, kkt, "converged")
+            return PathSQP(u, float(v.J[0]), it, kkt, "converged", values=v)
         if mu > 1e12:
-            return PathSQP(u, float(v.J[0]), it, kkt, "stalled")
+            return PathSQP(u, float(v.J[0]), it, kkt, "stalled", values=v)
         it += 1
         if log is not None and it % 10 == 0:
             log(it, float(v.J[0]), kkt)
@@ -609,7 +611,7 @@ def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_S
             mu = mu / 4 if mu > 1e-6 else 0.0
         else:
             mu = max(4 * mu, 1e-2 * float(np.trace(H)) / n)
-    return PathSQP(u, float(v.J[0]), it, kkt, "converged" if kkt <= tolerance else "iteration limit")
+    return PathSQP(u, float(v.J[0]), it, kkt, "converged" if kkt <= tolerance else "iteration limit", values=v)
 
 
 def _path_multipliers(problem: DesignProblem, u, v: Values, c, dc) -> tuple[float, dict]:

@@ -41,6 +41,8 @@ tuned loops' pressures approach Ps and Pr asymptotically (1.2e-4 of the range fr
 hundreds of samples), and at rho = 5000 the aggregate already counts that as a violation, which
 pushed the PD optimum from 111.94 to 121 mm; at rho = 3e4 SLSQP hit its iteration limit, at 1e5
 it converges (KKT 2e-9 in 84 iterations)."""
+KEPT_OUTPUTS: tuple[str, ...] = ("J", "dJ", "ks", "dks", "qmax")
+"""The objective kernel's outputs ``Values`` is made of (``_member_outputs``, ``DesignProblem.path_point``)."""
 QUANTITIES: tuple[str, ...] = ("y_max", "y_min", "P1_max", "P1_min", "P2_max", "P2_min", "i_max", "i_min")
 """The 8 aggregated path quantities, in the kernel's order (``ks`` output)."""
 
@@ -244,7 +246,7 @@ class DesignProblem:
         S = B[1 + self._columns]
         dq = np.array(ks_quantities(S[:, 0], S[:, 1], S[:, 2], 0.0, par.stroke, par.Ps - par.Pr, 0.0)[:6])
         c = q - self._bounds[member][:6, None]
-        v = self._values([member], [{k: np.array(out[k]) for k in ("J", "dJ", "ks", "dks", "qmax")}], dg_du, True)
+        v = self._values([member], [{k: np.array(out[k]) for k in KEPT_OUTPUTS}], dg_du, True)
         return v, c, np.transpose(dq, (0, 2, 1)) * dg_du
 
     def ks_gap(self, values: Values) -> float:
@@ -257,11 +259,10 @@ def _member_outputs(item) -> list[dict]:
     """Worker task: (spec, compiled, g, [p, ...]) -> per plant p the kernel's J, ks, qmax (and dJ, dks
     with sensitivities) as numpy arrays; several plants through the lane kernel when there is one."""
     spec, compiled, g, plants = item
-    keep = ("J", "dJ", "ks", "dks", "qmax")
     if compiled and len(plants) > 1:
         G = np.tile(np.asarray(g, float)[:, None], (1, len(plants)))
         outs = lanes.run_columns(spec, G, np.column_stack(plants))
         if outs is not None:
-            return [{k: o[k] for k in keep if k in o} for o in outs]
+            return [{k: o[k] for k in KEPT_OUTPUTS if k in o} for o in outs]
     f = kernel(spec, compiled)
-    return [{k: np.array(v[k]) for k in keep if k in v} for v in (f(g=g, p=p) for p in plants)]
+    return [{k: np.array(v[k]) for k in KEPT_OUTPUTS if k in v} for v in (f(g=g, p=p) for p in plants)]

@@ -33,6 +33,7 @@ import numpy as np
 from ehss_sym import lanes
 from ehss_sym.batch import batch_metrics, structure_groups
 from ehss_sym.executor import SerialExecutor
+from ehss_sym.fastpath import JACOBIAN_ABOVE
 from ehss_sym.gains import GAIN_NAMES, gains_dict, gains_from_vector
 from ehss_sym.margins import DesignMargins
 from ehss_sym.progress import PrintLog
@@ -64,9 +65,6 @@ PATH_RESERVE = 100
 Measured on the paper scenario's ADRC ``tuned`` (seed 0): run 3's answer ends the local phase after 400 of
 its 600; with the polish taking all 200 left (KS residual 4.3e-3 -> 7.7e-4, the MAE unchanged at 102.5869 mm)
 the per-sample stage on RK4 x32 had 15 and stopped at KKT 3.4e-4, not certified."""
-SHARED_SENS_FREE = 3
-"""A nominal set with more free gains than this differentiates all its controller's gains (``TuneTask.problem``):
-the number above which ``ehss_sym.fastpath.KernelSpec``'s ``auto`` method takes the plant-Jacobian sensitivities."""
 PATH_FLAG = 1e-3
 """A winner whose tuning discretisation's y, P1 or P2 differs from CVODES's by more than this (normalised by the
 stroke or by Ps - Pr, at any sample; ``path_deviation``) is flagged. Not rejected: the trust check's CVODES run
@@ -262,12 +260,13 @@ class TuneTask:
         """The set's ``DesignProblem`` on ``cfg`` (default the tuner's loop) over ``members`` (default all),
         on compiled kernels or the virtual machine as ``compiled`` says (default the set's ``compiled``).
 
-        A nominal set with more than SHARED_SENS_FREE free gains has kernels that differentiate every gain of
+        A nominal set with more free gains than ``ehss_sym.fastpath.JACOBIAN_ABOVE`` (so its kernels take the
+        plant-Jacobian sensitivities) has kernels that differentiate every gain of
         its controller, so ADRC ``tuned`` and ``tuned_b0`` share them (one RK4 x32 gradient kernel is 40 s of
         gcc here). With the plant-Jacobian sensitivities an extra direction costs next to nothing: measured on
         RK4 x32, 98.7 ms a call with b0's column against 104.2 ms without, the other columns equal bit for bit."""
         members = self.members if members is None else members
-        wide = not self.robust and self.space.n > SHARED_SENS_FREE
+        wide = not self.robust and self.space.n > JACOBIAN_ABOVE
         return DesignProblem(self.space, self.cfg if cfg is None else cfg, members, self.margins, self.ks_rho,
                              self.compiled if compiled is None else compiled, executor,
                              GAIN_NAMES[self.cfg.controller] if wide else None)
@@ -524,7 +523,7 @@ def _path_answer(task: TuneTask, fine: DesignProblem, answers: list[Answer], a0:
                        path=pc)
     answers[answers.index(a0)] = Answer(a0.run, gains, cert, maes[0], status[0], True, active_members=[0],
                                         iterations=a0.iterations + r.iterations,
-                                        ks_gap=fine.ks_gap(fine.member_values(r.u, [0])),
+                                        ks_gap=fine.ks_gap(r.values),
                                         substeps=fine.cfg.substeps)
 
 
