@@ -253,3 +253,20 @@ fig.tight_layout()
 gap = {k: path_deviation(r, v, sc_end.params)["P2_over_span"] for k, v in ends.items()}
 print({k: f"{v:.1e}" for k, v in gap.items()})
 assert gap["RK4 x8 (the tuner's)"] > 0.1 > 1e-5 > gap["RK4 x32"]
+
+# %% [markdown]
+# ## Do the seeds agree?
+#
+# Each set's `agreement` above counts the runs of one seed. `python -m tuning.seeds` repeats the whole
+# default run for seeds 0, 1, 2, 3 (`results/seeds.json`, `results/seeds.md`): a set has a result when
+# every seed's winner is within 0.5 % of the best seed's. The count is redone here from the seeds'
+# values (for `robust` the worst-case MAE over the uncertainty set).
+
+# %%
+study = json.loads((TUNED_GAINS.parent / "seeds.json").read_text(encoding="utf-8"))
+for row in study["sets"]:
+    values = [w["value_mm"] for w in row["seeds"]]
+    known = [v for v in values if v is not None]
+    assert row["seeds_within_0.5%"] == sum(v <= min(known) * 1.005 for v in known)
+    cells = " / ".join("n/a" if v is None else f"{v:.2f}" for v in values)
+    print(f"{row['controller']:4s} {row['label']:8s} {cells} mm: {row['verdict']}")
