@@ -120,3 +120,25 @@ def test_rejections_name_the_part_of_the_trust_check_that_failed():
     (row,) = seeds.compare([(s, seeds.winners(report, s)) for s in (3, 4)])
     md = seeds.markdown({"seeds": [3, 4], "command_per_seed": "x", "sets": [row]})
     assert "  - seed 3, no winner: run 1: outside the margins (left_domain); run 2: trust check failed" in md
+
+
+@pytest.mark.parametrize("failure, code", [(KeyboardInterrupt, 130), (ValueError("boom"), 1)])
+def test_an_interrupted_or_failed_second_seed_leaves_the_previous_files(tmp_path, monkeypatch, failure, code):
+    """The seeds' files are written once, after the last seed: an interrupt (exit 130) or a failure (exit 1)
+    in a later seed keeps the earlier ones byte for byte, and nothing else appears."""
+    for name in seeds.FILES:
+        (tmp_path / name).write_text(f"previous {name}\n")
+    calls = []
+
+    def run(args, prep, log):
+        calls.append(args.seed)
+        if len(calls) == 2:
+            raise failure
+        return {"gain_sets": [], "searches": {}, "settings": {}, "flags": []}
+
+    monkeypatch.setattr(seeds, "run", run)
+    assert seeds.main(SHORT + ["--seeds", "5,6,7", "--out", str(tmp_path)]) == code
+    assert calls == [5, 6]
+    for name in seeds.FILES:
+        assert (tmp_path / name).read_text() == f"previous {name}\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(seeds.FILES)
