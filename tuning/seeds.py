@@ -17,6 +17,7 @@ Exit status: 0 done; 2 bad input (one line, nothing written); 1 internal failure
 """
 from __future__ import annotations
 
+import argparse
 import sys
 import time
 from dataclasses import dataclass
@@ -212,6 +213,9 @@ def build_parser():
     p.add_argument("--seeds", default=DEFAULT_SEEDS, metavar="S,S,...",
                    help=f"seeds to compare, at least two (default {DEFAULT_SEEDS})")
     p.set_defaults(seed=None)
+    for action in p._actions:  # refused here (body): not shown
+        if action.dest in ("seed", "json"):
+            action.help = argparse.SUPPRESS
     return p
 
 
