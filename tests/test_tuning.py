@@ -689,3 +689,48 @@ def test_a_wider_set_of_differentiated_gains_changes_no_value_or_free_derivative
     assert pd.problem().sens_gains is None
     with pytest.raises(ValueError, match="missing b0"):
         DesignProblem(both, cfg, (sc,), DesignMargins(), sens_gains=free)._spec(0, True)
+
+
+@pytest.mark.parametrize("reasons, rounds", [
+    (["iteration limit", "iteration limit", "converged"], 3),  # out of iterations, nothing to add: go on
+    (["kkt residual above tolerance"], 1),  # stopped for another reason: that is the answer
+    (["iteration limit"] * 20, 8),  # never more than MAX_ROUNDS
+])
+def test_the_exchange_goes_on_after_a_round_that_ran_out_of_iterations(monkeypatch, reasons, rounds):
+    """Scenario exchange with stand-in solves: every member stays inside and the worst is active, so no
+    member joins; a round that ended at its iteration limit is followed by another on the same active set
+    from its point, until a round ends otherwise or MAX_ROUNDS are done."""
+    from types import SimpleNamespace
+
+    from tuning import tuner
+    from tuning.globalsearch import GlobalRun
+    from tuning.local import Certificate, LocalResult
+    from tuning.problem import Values
+
+    assert tuner.MAX_ROUNDS == 8
+    starts, actives = [], []
+
+    def solve(problem, u, active, max_iter, kind, call_iter):
+        k = len(starts)
+        starts.append(float(u[0]))
+        actives.append(list(active))
+        reason = reasons[k]
+        cert = Certificate(reason == "converged", 1e-6 if reason == "converged" else 1e-2, KKT_TOL, -1.0, [],
+                           "stand-in", max_iter, reason)
+        v = Values(np.array([10.0, 12.0]), None, np.zeros((2, 1)), None, np.zeros((2, 1)), np.zeros((2, 1)))
+        return LocalResult(np.array([u[0] + 1.0]), v, max_iter, 1, "", cert)
+
+    def exact(cfg, members, gains, margins, compiled, executor):
+        return [10.0, 12.0, 11.0], [True] * 3, ["ok"] * 3, SimpleNamespace(status=["ok"] * 3)
+
+    monkeypatch.setattr(tuner, "local_solve", solve)
+    monkeypatch.setattr(tuner, "exact_members", exact)
+    problem = SimpleNamespace(space=SimpleNamespace(gains=lambda u: [float(u[0])]),
+                              cfg=SimpleNamespace(controller="pd"), ks_gap=lambda values: 0.0)
+    g = GlobalRun(0, 1, np.array([0.0]), 12.0, 1, 1, "stand-in")
+    g.stress = [0, 1]
+    a = tuner._refine(problem, g, (object(),) * 3, DesignMargins(), 150, "worst", True, None, lambda m: None, "x")
+    assert len(starts) == rounds and starts == [float(k) for k in range(rounds)]  # each from the last point
+    assert actives == [[0, 1]] * rounds
+    assert a.iterations == 150 * rounds and a.certificate.reason == reasons[rounds - 1]
+    assert a.certificate.converged == (reasons[rounds - 1] == "converged") and a.worst_mae_mm == 12.0

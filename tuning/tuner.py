@@ -21,7 +21,10 @@ Robust tuning (``members`` = the nominal plant plus the check set of ``tuning.un
 scenario exchange: the local phase starts with the nominal plant alone; after each solve every
 member of the check set is re-simulated exactly in one batch, and the members that leave the
 margins or whose MAE exceeds the current worst case join the active set; it stops when no member
-of the check set does (then the worst case over the check set is the one the solver certified).
+of the check set does (then the worst case over the check set is the one the solver certified). A
+round that adds no member but ended at its iteration limit is followed by another on the same active
+set (at most MAX_ROUNDS in all): measured with 100 iterations a round, seed 0's robust ADRC run 1
+stopped there uncertified (KKT 1.8e-3, 291.3 mm worst case).
 """
 from __future__ import annotations
 
@@ -52,7 +55,8 @@ TRUST_RTOL = 1e-4
 LONG_FACTOR = 2.0
 """The winner is re-simulated over this many tuning horizons and must stay inside the margins."""
 MAX_ROUNDS = 8
-"""Scenario-exchange rounds of robust tuning, each a local phase of at most ``max_iter`` iterations."""
+"""Scenario-exchange rounds of robust tuning, each a local phase of at most ``max_iter`` iterations (a round
+on the same active set, after one that ran out of iterations, counts)."""
 ROBUST_CALL_ITER = 25
 """SLSQP iterations per call in the exchange rounds (``tuning.local.CALL_ITER`` is 200 for one plant).
 Measured on the ADRC robust set: with calls of 200 (and 240 iterations shared by the rounds) both
@@ -717,7 +721,9 @@ def _refine(problem, g: GlobalRun, members, margins, max_iter, objective, compil
             f"{lr.certificate.reason} (KKT {lr.certificate.optimality:.2e}), worst exact MAE "
             f"{_f(maes[worst])} mm, {sum(inside)}/{len(members)} members inside the margins")
         if not new:
-            break
+            if lr.certificate.reason != "iteration limit":
+                break
+            continue  # nothing to add, but the solve ran out of iterations: the same active set again
         active += new
     cert = lr.certificate
     cert.iterations = total
