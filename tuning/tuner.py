@@ -23,8 +23,9 @@ member of the check set is re-simulated exactly in one batch, and the members th
 margins or whose MAE exceeds the current worst case join the active set; it stops when no member
 of the check set does (then the worst case over the check set is the one the solver certified). A
 round that adds no member but ended at its iteration limit is followed by another on the same active
-set (at most MAX_ROUNDS in all): measured with 100 iterations a round, seed 0's robust ADRC run 1
-stopped there uncertified (KKT 1.8e-3, 291.3 mm worst case).
+set (at most MAX_ROUNDS in all). Measured on the paper scenario, ``--seed 2``: the robust ADRC
+answer used to stop there, at 275.9 mm worst case and not certified; with the rounds that follow it
+ends at 243.2 mm (``results/seeds.md``).
 """
 from __future__ import annotations
 
