@@ -234,14 +234,13 @@ def main(argv: list[str] | None = None) -> int:
         check_output_set(args.out, FILES, "--out")  # before the first seed's minutes of work
         prep = prepare(args)
         t0 = time.perf_counter()
-        per_seed, settings = [], None
+        per_seed, reports = [], []
         for k, seed in enumerate(seeds):
             log(f"[seeds] seed {seed} ({k + 1} of {len(seeds)})")
             args.seed = seed
-            report = run(args, prep, log)
-            settings = settings or {key: v for key, v in report["settings"].items() if key != "seed"}
-            per_seed.append((seed, winners(report, seed)))
-        args.seed = None
+            reports.append(run(args, prep, log))
+            per_seed.append((seed, winners(reports[-1], seed)))
+        settings = {key: v for key, v in reports[0]["settings"].items() if key != "seed"}
         argv_used = list(sys.argv[1:] if argv is None else argv)
         rest = _without_seeds(argv_used)
         out = {"command": " ".join(["python -m tuning.seeds"] + argv_used),
