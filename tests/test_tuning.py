@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -621,7 +622,7 @@ def test_schedule_finishes_a_set_once_its_runs_and_build_are_done_and_before_wai
     tasks = [small, rob, big]
     jobs = [(t, j) for t, task in enumerate(tasks) for j in task.jobs()]
     ex, said = _Deferred(2), []
-    results = tuner._schedule(tasks, jobs, ex, None, said.append)
+    results = tuner._schedule(tasks, jobs, {}, ex, None, said.append)
     assert ex.peak == 2
     submitted = [e for what, e in ex.events if what == "submit"]
     assert [e for e in submitted if e[0] == "fine"] == [("fine", "big", None)]
@@ -638,13 +639,104 @@ def test_schedule_finishes_a_set_once_its_runs_and_build_are_done_and_before_wai
     assert sorted(said) == ["big finished", "rob finished", "small finished"]
 
 
+def test_a_start_from_another_sets_winner_runs_after_that_finish_and_before_the_sets_own(monkeypatch):
+    """``TuneTask.start_from`` in ``tuner._schedule`` (stand-in executor of 2 slots, work stubbed) and in
+    ``tune_many``'s serial path: the robust set's start from the ``tuned`` winner is submitted only after the
+    ``tuned`` finish is done, carries that winner's gains and the run index after the set's own runs, and the
+    robust finish waits for it and gets it last; a source without a winner adds no start, and the finish still
+    comes. A start naming no earlier set of the controller is refused."""
+    from types import SimpleNamespace
+
+    from tuning import tuner
+
+    def work(item):
+        kind, arg = item
+        if kind == "run":
+            job = arg[0]
+            return (job.task.label, job.run, job.start), None, 0.0
+        task, outs, _ = arg
+        best = None if task.label == "lost" else SimpleNamespace(gains=[7.0, 8.0])
+        return SimpleNamespace(label=task.label, outs=outs, best=best), []
+
+    monkeypatch.setattr(tuner, "_work_item", work)
+    sc = Scenario(horizon=0.2)
+    space = SearchSpace.build("pd", ("Kp", "Kd"), [2.0, 0.06])
+    cfg = loop_config(sc, "pd", "sampled", "rk", 8)
+    tuned = tuner.TuneTask("tuned", space, cfg, (sc,), DesignMargins(), 2, 0, 10, 150)
+    rob = tuner.TuneTask("robust", space, cfg, (sc, sc), DesignMargins(), 2, 0, 10 ** 6, 150, start_from="tuned")
+    for source, start in ((tuned, (7.0, 8.0)), (replace(tuned, label="lost"), None)):
+        tasks = [source, replace(rob, start_from=source.label)]
+        jobs = [(t, j) for t, task in enumerate(tasks) for j in task.jobs()]
+        ex = _Deferred(2)
+        results = tuner._schedule(tasks, jobs, tuner._start_sources(tasks), ex, None, lambda msg: None)
+        own = [("robust", 0, None), ("robust", 1, None)]
+        assert [o[0] for o in results[1].outs] == own + ([("robust", 2, start)] if start else [])
+        events = ex.events
+        finish_src = events.index(("done", ("finish", source.label, None)))
+        finish_rob = events.index(("submit", ("finish", "robust", None)))
+        assert finish_src < finish_rob
+        if start:
+            assert finish_src < events.index(("submit", ("run", "robust", 2))) < finish_rob
+        else:
+            assert ("submit", ("run", "robust", 2)) not in events
+    with pytest.raises(ValueError, match="not an earlier set"):
+        tuner._start_sources([rob, tuned])
+
+    seen = []
+
+    def serial_run(item, executor=None):
+        seen.append((item[0].task.label, item[0].run, item[0].start))
+        return item[0].run
+
+    monkeypatch.setattr(tuner, "run_job", serial_run)
+    monkeypatch.setattr(tuner, "_finish", lambda task, outs, ex, say: SimpleNamespace(
+        outs=outs, best=SimpleNamespace(gains=[3.0, 4.0]) if task.label == "tuned" else None))
+    results = tuner.tune_many([tuned, rob], tuner.SerialExecutor())
+    assert seen == [("tuned", 0, None), ("tuned", 1, None), ("robust", 0, None), ("robust", 1, None),
+                    ("robust", 2, (3.0, 4.0))]
+    assert results[1].outs == [0, 1, 2]
+
+
+@pytest.mark.slow
+def test_a_start_from_the_tuned_winner_gives_the_same_answer_on_one_worker_and_two(tmp_path):
+    """A short PD robust set started from its ``tuned`` set's winner (``TuneTask.start_from``), tuned with
+    ``tune_many`` on the serial executor and on a pool of 2 (``_schedule``): the same answers bit for bit;
+    the start is one more answer (run index after the global runs, ``start`` = ``tuned``), not a global run
+    and not counted in the agreement; if it is inside the margins, plain ``simulate`` on every member of
+    the check set keeps it ``ok`` inside them."""
+    from ehss_sym.executor import SerialExecutor, get_executor
+    from tuning import tuner
+    from tuning.uncertainty import corners, load_uncertainty
+
+    sc = Scenario(horizon=0.3)
+    space = SearchSpace.build("pd", ("Kp", "Kd"), [2.0, 0.06])
+    cfg = loop_config(sc, "pd", "sampled", "rk", 4)
+    uset = load_uncertainty("practical")
+    members = (sc,) + tuple(corners(sc, uset))
+    tasks = [tuner.TuneTask("tuned", space, cfg, (sc,), DesignMargins(), 1, 0, 40, 20),
+             tuner.TuneTask("robust", space, cfg, members, uset.margins, 1, 0, 40, 20, "worst", start_from="tuned")]
+    want = tuner.tune_many(tasks, SerialExecutor())
+    got = tuner.tune_many(tasks, get_executor(2))
+
+    def key(res):
+        return [(a.run, a.start, list(a.gains), a.score, a.certificate.reason) for a in res.answers]
+
+    assert [key(r) for r in got] == [key(r) for r in want]
+    rob = want[1]
+    assert len(rob.global_runs) == 1 and all(g.run == 0 for g in rob.global_runs)
+    start = [a for a in rob.answers if a.start is not None]
+    assert len(start) == 1 and start[0].start == "tuned" and start[0].run == 1 and start[0].name == "the tuned start"
+    assert rob.agreement <= sum(1 for a in rob.answers if a.start is None)
+    if start[0].inside:
+        for member in members:
+            _inside_margins(member, start[0].gains, 4, uset.margins)
+
+
 def test_a_wider_set_of_differentiated_gains_changes_no_value_or_free_derivative():
     """``DesignProblem.sens_gains``: with b0 differentiated too (the kernel ADRC ``tuned`` shares with ``tuned_b0``),
     J, c, the per-sample constraints and their derivatives in the seven free gains equal those of the kernel
     without b0's column bit for bit; and central differences of J in b0 (values only) give the extra column
     the wide kernel carries. ``TuneTask.problem`` widens only nominal sets with more than 3 free gains."""
-    from dataclasses import replace
-
     from tuning import tuner
 
     sc = Scenario(horizon=0.2)

@@ -8,7 +8,8 @@ For each controller and each gain set asked for (``--sets``, default all):
 - ``robust``: the worst-case (or ``--robust-objective mean``) MAE over an uncertainty set
   (``--robust``, default the built-in ``practical``) with its margins holding for every member of
   the check set (``tuning.uncertainty``: corners plus seeded samples, and the nominal plant and corners on
-  each of the set's moves that then hold still).
+  each of the set's moves that then hold still). ADRC's robust set also starts a scenario exchange from
+  the ``tuned`` winner when the run tunes that set (``ROBUST_FROM_TUNED``).
 
 Each set is found by ``tuning.tuner.tune``: ``--runs`` independent global runs (seeded screening
 and CMA-ES over log-gains through the compiled batch path), each refined by SLSQP with exact
@@ -68,7 +69,18 @@ phase is still a lottery per run: 6 of these 9 runs found the basin."""
 ROBUST_EVALS_FACTOR = {"pd": 0.5, "adrc": 0.25}
 """The robust sets' global phase (nominal plant with the set's margins) gets this share of the budget: 300 and
 2000 runs by default, the largest single item of work already (its scenario exchange over 194 plants)."""
-ROBUST_RUNS = 2
+ROBUST_RUNS = {"pd": 2, "adrc": 1}
+"""Independent global runs of a robust set, at most (``--runs`` caps them)."""
+ROBUST_FROM_TUNED = ("adrc",)
+"""Controllers whose robust set also starts a local phase (scenario exchange) from the winner of their
+``tuned`` set, when the same run tunes it (``tuning.tuner.TuneTask.start_from``). Measured on the paper
+scenario (2026-12-21): ADRC's robust global runs end in different basins on different seeds (worst cases
+213.8, 290.2 and 243.2 mm on seeds 0-2 with two global runs each; on seed 3 both answers went ``invalid``
+over twice the horizon), while the exchange from the nominal ``tuned`` winner (102.577 mm, a slow TD and
+observer with a stiff law) ends at 213.817 mm, certified (KKT 2.4e-6) and trusted, on the check sets of
+seeds 1 and 3 alike, in about 85 s of work: as much as the second global run it replaces. PD's robust
+global runs reach 360.187 mm on every seed, and its start from the ``tuned`` winner (which rides Ps) ended
+infeasible after 70 s of work, so PD has none."""
 ROBUST_MAX_ITER = 150
 """SLSQP iterations per scenario-exchange round of a robust set (each round re-solves from the last)."""
 ROBUST_SAMPLES = 64
@@ -130,8 +142,9 @@ def build_parser() -> OneLineArgumentParser:
                    help=f"simulated time [s], a whole number of samples, at most {MAX_TUNING_SAMPLES} samples "
                         "(default: the scenario's)")
     p.add_argument("--runs", "--starts", dest="runs", type=starts_type, default=DEFAULT_RUNS, metavar="N",
-                   help=f"independent global runs per gain set (default {DEFAULT_RUNS}; robust sets use "
-                        f"min(N, {ROBUST_RUNS}))")
+                   help=f"independent global runs per gain set (default {DEFAULT_RUNS}; the robust sets use "
+                        f"min(N, {ROBUST_RUNS['pd']}) for PD, min(N, {ROBUST_RUNS['adrc']}) for ADRC plus a "
+                        "start from ADRC's tuned winner)")
     p.add_argument("--evals", type=int_in(1, MAX_EVALS), default=None, metavar="N",
                    help="simulations per global run (default: PD 600, ADRC 8000; the robust sets get half of "
                         "it (PD) or a quarter (ADRC))")
@@ -293,15 +306,18 @@ def run(args, prep, log) -> dict:
                 for d, T in (mv for mv in prep["uncertainty"].moves if mv not in kept):
                     log(f"[{label} {ctrl}] move [{d:g} m, {T:g} s] of set {prep['uncertainty'].name!r} left out: it "
                         f"does not leave {HOLD_MIN:g} s of the {sc.horizon:g} s horizon to stand still")
-            runs = min(args.runs, ROBUST_RUNS) if robust else args.runs
+            runs = min(args.runs, ROBUST_RUNS[ctrl]) if robust else args.runs
             ev = max(1, int(evals * ROBUST_EVALS_FACTOR[ctrl])) if robust else evals
             max_iter = args.max_iter or (ROBUST_MAX_ITER if robust else DEFAULT_MAX_ITER[ctrl])
             tune_cfg = loop_config(sc, ctrl, args.mode, "rk", args.robust_substeps) if robust else cfg
+            start = robust and ctrl in ROBUST_FROM_TUNED and "tuned" in prep["labels"]
             log(f"[{label} {ctrl}] tuning {', '.join(space.free)} over {len(members)} plant(s), margins "
-                f"{margins.as_dict()}: {runs} global runs of {ev} simulations")
+                f"{margins.as_dict()}: {runs} global run(s) of {ev} simulations"
+                + (", and a start from the tuned winner" if start else ""))
             tasks.append(TuneTask(label, space, tune_cfg, tuple(members), margins, runs, args.seed, ev, max_iter,
                                   args.robust_objective if robust else "single", compiled=not args.no_compile,
-                                  ks_rho=args.ks_rho, check_cfg=cfg))
+                                  ks_rho=args.ks_rho, check_cfg=cfg,
+                                  start_from="tuned" if start else None))
     # every set's runs share the workers (one map); the sets' answers do not depend on it
     for task, res in zip(tasks, tune_many(tasks, prep["executor"], log)):
         ctrl, label, space, margins, members = task.cfg.controller, task.label, task.space, task.margins, task.members
@@ -324,7 +340,7 @@ def run(args, prep, log) -> dict:
                                                        "iterations", "probe", "path", "resolved")
                                   if cert[k] is not None},
                      termination=cert["reason"], ks_gap=b.ks_gap, free=list(space.free),
-                     agreement={"runs": len(res.global_runs), "within_0.5%": res.agreement},
+                     agreement={"runs": len(res.global_runs), "within_0.5%": res.agreement}, found_by=b.name,
                      check=b.check)
         if label == "robust":
             worst = (b.check or {}).get("members_worst_mae_mm", b.worst_mae_mm)  # with --substeps, as mae_mm

@@ -73,6 +73,8 @@ class SeedWinner:
     """The report's flags on this set (e.g. why an answer failed the trust check)."""
     why: tuple[str, ...] = ()
     """Without a winner: why each answer was not taken (``rejections``)."""
+    found_by: str | None = None
+    """Which answer won: ``run N`` (a global run) or ``the tuned start`` (``tuning.tuner.Answer.name``)."""
 
     @classmethod
     def missing(cls, seed: int, flags=(), why=()) -> "SeedWinner":
@@ -82,7 +84,8 @@ class SeedWinner:
     def as_dict(self) -> dict:
         return {"seed": self.seed, "value_mm": self.value_mm, "mae_mm": self.mae_mm, "converged": self.converged,
                 "runs_within_0.5%": f"{self.within}/{self.runs}", "termination": self.termination,
-                "gains": self.gains, "flags": list(self.flags), "why_no_winner": list(self.why)}
+                "gains": self.gains, "flags": list(self.flags), "why_no_winner": list(self.why),
+                "found_by": self.found_by}
 
 
 def rejections(search: dict) -> list[str]:
@@ -90,7 +93,8 @@ def rejections(search: dict) -> list[str]:
     part of its trust check (``tuning.tuner.trust_check``) that failed."""
     out = []
     for a in search.get("answers", []):
-        run, c = f"run {a['run'] + 1}", a.get("check")
+        run = f"run {a['run'] + 1}" if a.get("start") is None else f"the {a['start']} start"
+        c = a.get("check")
         if not a.get("inside_margins"):
             out.append(f"{run}: outside the margins ({a.get('status')})")
             continue
@@ -129,7 +133,7 @@ def winners(report: dict, seed: int) -> dict[tuple[str, str], SeedWinner]:
         out[(ctrl, label)] = SeedWinner(
             seed, value, s.get("mae_mm"), bool((s.get("certificate") or {}).get("converged")),
             int(agree.get("runs", 0)), int(agree.get("within_0.5%", 0)), s.get("termination"), s["gains"],
-            tuple(flags))
+            tuple(flags), found_by=s.get("found_by"))
     return out
 
 
@@ -170,7 +174,8 @@ def markdown(report: dict) -> str:
     lines = [f"# Does the answer depend on the seed? (`tuning.optimize`, seeds {', '.join(map(str, seeds))})", "",
              f"Each seed is a whole `{report['command_per_seed']}` run. A cell is that seed's winner: the MAE "
              "[mm] (for `robust`, the worst-case MAE over the uncertainty set), `c` when certified converged, "
-             "and how many of the seed's own runs agree with it. A set has a result when every seed reaches the "
+             "and how many of the seed's global runs agree with it (`tuned start` when the winner came from the "
+             "local phase started at the `tuned` winner, not from a global run). A set has a result when every seed reaches the "
              f"best value within {100 * AGREE_RTOL:g} %.", "",
              "| controller | label | " + " | ".join(f"seed {s}" for s in seeds)
              + f" | seeds within {100 * AGREE_RTOL:g} % | certified |",
@@ -179,7 +184,9 @@ def markdown(report: dict) -> str:
         cells = []
         for w in r["seeds"]:
             v = w["value_mm"]
-            cells.append("n/a" if v is None else f"{v:.4f}{' c' if w['converged'] else ''} ({w['runs_within_0.5%']})")
+            by = w.get("found_by") or ""
+            by = f", {by[4:]}" if by.startswith("the ") else ""
+            cells.append("n/a" if v is None else f"{v:.4f}{' c' if w['converged'] else ''} ({w['runs_within_0.5%']}{by})")
         lines.append(f"| {r['controller']} | {r['label']} | " + " | ".join(cells)
                      + f" | {r['seeds_within_0.5%']}/{r['of']} | {r['certified']}/{r['of']} |")
     lines += ["", "## Verdict", ""]

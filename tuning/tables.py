@@ -92,6 +92,7 @@ SUMMARY_ROWS = (
     ("MAE / limit", _ratio),
     ("certificate", _cert),
     ("runs within 0.5 %", _agree),
+    ("found by", lambda s: s.get("found_by")),
 )
 """Summary rows; for a run that stopped (``invalid``/``diverged``) the MAE uses the samples before the stop."""
 

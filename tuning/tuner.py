@@ -26,6 +26,11 @@ round that adds no member but ended at its iteration limit is followed by anothe
 set (at most MAX_ROUNDS in all). Measured on the paper scenario, ``--seed 2``: the robust ADRC
 answer used to stop there, at 275.9 mm worst case and not certified; with the rounds that follow it
 ends at 243.2 mm (``results/seeds.md``).
+
+A set can also start one local phase from another set's winner (``TuneTask.start_from``; the robust ADRC
+set from the ``tuned`` winner, ``tuning.optimize.ROBUST_FROM_TUNED``): a continuation from the nominal
+optimum, run once that set's finish is in. Its answer competes for the winner like the others, is named
+``the tuned start`` (``Answer.start``), and is not counted among the independent runs that agree.
 """
 from __future__ import annotations
 
@@ -100,6 +105,15 @@ class Answer:
     check: dict | None = None
     substeps: int | None = None
     """RK4 steps per sample of ``mae_mm`` and ``status`` when not the task's (``_path_polish``'s answers)."""
+    start: str | None = None
+    """The label of the set whose winner started this answer's local phase (``TuneTask.start_from``); None
+    for an answer of an independent global run."""
+
+    @property
+    def name(self) -> str:
+        """How the flags and reports name the answer: ``run N``, or ``the tuned start`` for the start from
+        the ``tuned`` winner."""
+        return f"run {self.run + 1}" if self.start is None else f"the {self.start} start"
 
     @property
     def score(self) -> float:
@@ -110,7 +124,7 @@ class Answer:
                 "certificate": self.certificate.as_dict(), "mae_mm": self.mae_mm, "status": self.status,
                 "inside_margins": self.inside, "worst_mae_mm": self.worst_mae_mm,
                 "worst_member": self.worst_member, "active_members": self.active_members,
-                "ks_gap": self.ks_gap, "check": self.check, "substeps": self.substeps}
+                "ks_gap": self.ks_gap, "check": self.check, "substeps": self.substeps, "start": self.start}
 
 
 @dataclass
@@ -242,6 +256,11 @@ class TuneTask:
     x0: object = None
     check_cfg: object = None
     """The loop of the trust check's long horizon and (robust sets) member re-runs; default ``cfg``."""
+    start_from: str | None = None
+    """Label of another set of this controller, earlier in the same ``tune_many`` call, whose winner also
+    starts a local phase of this set (after that set's finish; none if it has no winner). Its answer
+    competes for the winner but is not an independent run: ``TuneResult.agreement`` does not count it.
+    ``tuning.optimize`` gives the robust sets ``tuned`` (module docstring)."""
 
     @property
     def robust(self) -> bool:
@@ -259,7 +278,14 @@ class TuneTask:
         return self.max_iter if self.robust else max(1, (2 * self.max_iter) // 3)
 
     def jobs(self) -> list["RunJob"]:
+        """The independent runs (the start from ``start_from``'s winner is not one: ``start_job``)."""
         return [RunJob(self, r) for r in range(self.runs)]
+
+    def start_job(self, source: "TuneResult | None") -> "RunJob | None":
+        """The local phase from ``source``'s winner (the result of set ``start_from``), or None."""
+        if self.start_from is None or source is None or source.best is None:
+            return None
+        return RunJob(self, self.runs, tuple(source.best.gains))
 
     def problem(self, cfg=None, members=None, executor=None, compiled: bool | None = None) -> DesignProblem:
         """The set's ``DesignProblem`` on ``cfg`` (default the tuner's loop) over ``members`` (default all),
@@ -303,18 +329,41 @@ def tune_many(tasks, executor=None, log=None) -> list[TuneResult]:
 
     say = log or (lambda msg: None)
     jobs = [(t, j) for t, task in enumerate(tasks) for j in task.jobs()]
+    sources = _start_sources(tasks)
     with threadpool_limits(limits=1):
         if len(jobs) > 1 and getattr(executor, "workers", 1) > 1:
             executor.map(_prebuild, _build_items(tasks))
-            return _schedule(tasks, jobs, executor, log if isinstance(log, PrintLog) else None, say)
-        outs = [run_job((j, say), executor) for _, j in jobs]
-        return [_finish(task, [o for (t, _), o in zip(jobs, outs) if t == i], executor, say)
-                for i, task in enumerate(tasks)]
+            return _schedule(tasks, jobs, sources, executor, log if isinstance(log, PrintLog) else None, say)
+        results: list[TuneResult] = []
+        for i, task in enumerate(tasks):  # a start's source set comes earlier (_start_sources)
+            outs = [run_job((j, say), executor) for j in task.jobs()]
+            start = task.start_job(results[sources[i]]) if i in sources else None
+            if start is not None:
+                outs.append(run_job((start, say), executor))
+            results.append(_finish(task, outs, executor, say))
+        return results
 
 
-def _schedule(tasks, jobs, executor, task_log, say) -> list[TuneResult]:
+def _start_sources(tasks) -> dict[int, int]:
+    """Index of the set named by each task's ``start_from`` (the same controller, earlier in ``tasks``)."""
+    sources = {}
+    for i, t in enumerate(tasks):
+        if t.start_from is None:
+            continue
+        k = next((k for k in range(i) if tasks[k].label == t.start_from
+                  and tasks[k].cfg.controller == t.cfg.controller), None)
+        if k is None:
+            raise ValueError(f"set {t.label!r} starts from {t.start_from!r}, which is not an earlier set of "
+                             f"controller {t.cfg.controller}")
+        sources[i] = k
+    return sources
+
+
+def _schedule(tasks, jobs, sources, executor, task_log, say) -> list[TuneResult]:
     """``tune_many`` on several workers: at most ``workers`` items at a time, the next one taken from the
-    x32 builds, then the finishes that are ready, then the runs (longest first). A nominal set's x32
+    x32 builds, then the finishes that are ready, then the starts from another set's winner (``sources``:
+    task -> the task it starts from; each one queued when that set's finish is in), then the runs
+    (longest first). A nominal set's x32
     kernels are built as soon as one of its runs ends with an answer inside the margins that is not
     certified (only then can its finish run the per-sample stage: a set whose runs all certify, PD on
     the paper scenario, never builds them). A set's finish is ready when its runs and that build are
@@ -323,7 +372,9 @@ def _schedule(tasks, jobs, executor, task_log, say) -> list[TuneResult]:
     builds: list = []
     runs = [("run", k) for k in sorted(range(len(jobs)), key=lambda k: (-_job_weight(jobs[k][1]), k))]
     finishes: list = []
-    left = [sum(1 for t, _ in jobs if t == i) for i in range(len(tasks))]
+    starts: list = []
+    jobs = list(jobs)
+    left = [sum(1 for t, _ in jobs if t == i) + (i in sources) for i in range(len(tasks))]
     unbuilt: set = set()
     asked: set = set()
     outs: list = [None] * len(jobs)
@@ -335,13 +386,16 @@ def _schedule(tasks, jobs, executor, task_log, say) -> list[TuneResult]:
             runs_of = [o for (t, _), o in zip(jobs, outs) if t == i]
             finishes.append(("finish", (tasks[i], runs_of, task_log), i))
 
-    while builds or finishes or runs or running:
-        while len(running) < executor.workers and (builds or finishes or runs):
+    while builds or finishes or starts or runs or running:
+        while len(running) < executor.workers and (builds or finishes or starts or runs):
             if builds:
                 kind, i = builds.pop(0)
                 arg = tasks[i]
             elif finishes:
                 kind, arg, i = finishes.pop(0)
+            elif starts:
+                kind, i = starts.pop(0)
+                arg = (jobs[i][1], task_log)
             else:
                 kind, i = runs.pop(0)
                 arg = (jobs[i][1], task_log)
@@ -366,6 +420,15 @@ def _schedule(tasks, jobs, executor, task_log, say) -> list[TuneResult]:
                 results[i], lines = out
                 for line in lines:
                     say(line)
+                for d in sorted(d for d, k in sources.items() if k == i):
+                    start = tasks[d].start_job(results[i])
+                    if start is None:  # no winner to start from: the set goes on without
+                        left[d] -= 1
+                        ready(d)
+                        continue
+                    jobs.append((d, start))
+                    outs.append(None)
+                    starts.append(("run", len(jobs) - 1))
     return results
 
 
@@ -404,7 +467,7 @@ def _finish(task: TuneTask, outs, executor, say) -> TuneResult:
     objective, compiled, max_iter = task.objective, task.compiled, task.max_iter
     ctrl = cfg.controller
     robust = task.robust
-    granted = [g for g, _, _ in outs]
+    granted = [g for g, _, _ in outs if g.run < task.runs]  # the independent global runs
     answers = [a for _, a, _ in outs if a is not None]
     busy = sum(sec for _, _, sec in outs)
     problem = task.problem(executor=executor if robust else None)
@@ -427,7 +490,8 @@ def _finish(task: TuneTask, outs, executor, say) -> TuneResult:
         flags += resolved_check(task, best)
     agree = 0
     if best is not None:
-        agree = sum(1 for a in answers if a.inside and abs(a.score - best.score) <= AGREE_RTOL * best.score)
+        agree = sum(1 for a in answers if a.inside and a.start is None
+                    and abs(a.score - best.score) <= AGREE_RTOL * best.score)
         check = best.check or {}
         dev = check.get("path_deviation")
         if dev and max(dev["y_over_stroke"], dev["P1_over_span"], dev["P2_over_span"]) > PATH_FLAG:
@@ -549,7 +613,7 @@ def _winner(task: TuneTask, answers: list[Answer], executor) -> tuple[Answer | N
         if a.check is None:
             a.check = _trust(task, a, executor)
             if not a.check["passed"]:
-                flags.append(f"{label}: run {a.run + 1}'s answer failed the trust check: {a.check}")
+                flags.append(f"{label}: {a.name}'s answer failed the trust check: {a.check}")
         return bool(a.check["passed"])
 
     top = next((a for a in inside if trusted(a)), None)
@@ -564,10 +628,10 @@ def _winner(task: TuneTask, answers: list[Answer], executor) -> tuple[Answer | N
     if not worse:
         flags.append(f"{label}: no answer was certified converged, inside the margins and trusted "
                      f"({sum(not a.certificate.converged for a in inside)} inside but not certified)")
-    flags.append(f"{label}: reported run {top.run + 1}'s answer, NOT certified ({top.certificate.reason}, "
+    flags.append(f"{label}: reported {top.name}'s answer, NOT certified ({top.certificate.reason}, "
                  f"KKT {top.certificate.optimality:.2e})")
     if worse:
-        flags.append(f"{label}: run {worse[0].run + 1}'s answer is certified (KKT {worse[0].certificate.optimality:.1e}) "
+        flags.append(f"{label}: {worse[0].name}'s answer is certified (KKT {worse[0].certificate.optimality:.1e}) "
                      f"at {worse[0].score:.4g} mm, {100 * (worse[0].score / top.score - 1):.1f} % above the "
                      f"reported one: a local optimum of another basin, not reported")
     return top, flags
@@ -584,10 +648,12 @@ def _trust(task: TuneTask, a: Answer, executor) -> dict:
 
 @dataclass(frozen=True)
 class RunJob:
-    """Independent run ``run`` of ``task``: its global phase and the local phase from its best point."""
+    """Independent run ``run`` of ``task``: its global phase and the local phase from its best point; or,
+    with ``start`` (gains, controller order), the local phase from there (``TuneTask.start_job``)."""
 
     task: TuneTask
     run: int
+    start: tuple | None = None
 
 
 def _build_items(tasks) -> list[tuple[str, TuneTask]]:
@@ -647,6 +713,14 @@ def run_job(item, executor=None) -> tuple[GlobalRun, "Answer | None", float]:
     with threadpool_limits(limits=1):
         def glog(gen, f):
             say(f"[{label} {ctrl}] global run {r + 1}/{t.runs} generation {gen}: best fitness {f:.4f} mm")
+        if job.start is not None:
+            g = _start_point(t, job, executor)
+            say(f"[{label} {ctrl}] run {r + 1}: the local phase starts from the {t.start_from} winner "
+                f"({'feasible' if g.feasible else 'infeasible'} on this set's plants)")
+            a = _refine(t.problem(executor=executor if t.robust else None), g, t.members, t.margins, t.run_iter,
+                        t.objective, t.compiled, executor, say, label)
+            a.start = t.start_from
+            return g, a, time.perf_counter() - t0
         if t.robust:
             g = _robust_global(t.space, t.cfg, t.members, t.margins, r, t.seed, t.max_evals, t.compiled, executor,
                                glog)
@@ -667,15 +741,33 @@ GLOBAL_STRESS = 8
 """Members of the robust global phase besides the nominal plant: the worst ones for its first stage."""
 
 
+def _stress(cfg, members, margins, u, space, compiled, executor) -> tuple[list[int], float]:
+    """The GLOBAL_STRESS members of the check set on which unit point ``u`` fares worst (by the global
+    phase's fitness), and its worst fitness over all members [mm]."""
+    _, _, _, res = exact_members(cfg, members, space.gains(u), margins, compiled, executor)
+    fit = [fitness_of(res, k, members[k], margins) for k in range(len(members))]
+    return sorted(range(1, len(members)), key=lambda k: (-fit[k], k))[:GLOBAL_STRESS], max(fit)
+
+
+def _start_point(t: TuneTask, job: "RunJob", executor) -> GlobalRun:
+    """The pseudo global run of a start from another set's winner: that point (clipped into this set's box)
+    and, for a robust set, the members it fares worst on as the first active set (as ``_robust_global``)."""
+    u = np.clip(t.space.unit(list(job.start)), 0.0, 1.0)
+    if not t.robust:
+        return GlobalRun(job.run, -1, u, float("nan"), 0, 0, f"start: the {t.start_from} winner")
+    stress, worst = _stress(t.cfg, t.members, t.margins, u, t.space, t.compiled, executor)
+    g = GlobalRun(job.run, -1, u, worst, 0, 0, f"start: the {t.start_from} winner")
+    g.stress = [0] + stress
+    return g
+
+
 def _robust_global(space, cfg, members, margins, r, seed, max_evals, compiled, executor, glog) -> GlobalRun:
     """Robust global run: half the budget on the nominal plant with the set's margins; then the
     GLOBAL_STRESS members of the check set on which that answer fares worst join, and CMA-ES goes on
     from it over all of them (worst member's fitness) with the other half."""
     ev0 = Evaluator(space, cfg, members[:1], margins, compiled, executor)
     g0 = global_run(ev0, r, seed, max(1, max_evals // 2), log=glog)
-    _, _, _, res = exact_members(cfg, members, space.gains(g0.best_u), margins, compiled, executor)
-    fit = [fitness_of(res, k, members[k], margins) for k in range(len(members))]
-    stress = sorted(range(1, len(members)), key=lambda k: (-fit[k], k))[:GLOBAL_STRESS]
+    stress, _ = _stress(cfg, members, margins, g0.best_u, space, compiled, executor)
     ev = Evaluator(space, cfg, (members[0],) + tuple(members[k] for k in stress), margins, compiled, executor)
     g = global_run(ev, r, seed, max(1, max_evals // 2), x0=g0.best_u, log=glog, screen=64)
     g.stress = [0] + list(stress)
