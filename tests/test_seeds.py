@@ -100,21 +100,24 @@ def test_each_seed_is_the_optimize_run_with_that_seed(tmp_path):
 
 
 def test_rejections_name_the_part_of_the_trust_check_that_failed():
-    ok = {"passed": True, "rel_diff": 1e-9, "inside_margins": True, "long_inside_margins": True}
-    long_bad = dict(ok, passed=False, long_inside_margins=False, long_horizon_s=10.0, long_status="invalid")
-    members_bad = dict(ok, passed=False, members_substeps=8, members_inside=False, members_rel_diff=3e-4)
+    ok = {"passed": True, "failed": []}
+    long_bad = {"passed": False, "failed": ["CVODES over 10 s: invalid"]}
+    members_bad = {"passed": False, "failed": ["a member re-run on RK4 x8 leaves the margins",
+                                               "worst member MAE on RK4 x8 off by 0.0003"]}
     search = {"answers": [
         {"run": 0, "inside_margins": False, "status": "left_domain", "check": None},
         {"run": 1, "inside_margins": True, "check": long_bad},
         {"run": 2, "inside_margins": True, "check": ok},
-        {"run": 3, "inside_margins": True, "check": members_bad},
+        {"run": 3, "inside_margins": True, "check": members_bad, "start": None},
         {"run": 4, "inside_margins": True, "check": None},  # never checked: a better answer was taken
+        {"run": 5, "inside_margins": True, "check": long_bad, "start": "tuned"},
     ]}
     assert seeds.rejections(search) == [
         "run 1: outside the margins (left_domain)",
         "run 2: trust check failed (CVODES over 10 s: invalid)",
         "run 4: trust check failed (a member re-run on RK4 x8 leaves the margins; worst member MAE on RK4 x8 "
-        "off by 0.0003)"]
+        "off by 0.0003)",
+        "the tuned start: trust check failed (CVODES over 10 s: invalid)"]
     report = _report([("adrc", "robust", None, None, False)])
     report["searches"]["adrc/robust"] = search
     (row,) = seeds.compare([(s, seeds.winners(report, s)) for s in (3, 4)])

@@ -349,14 +349,17 @@ def test_trust_check_reruns_every_member_with_the_check_loop_and_rejects_a_wrong
     ok = trust_check(cfg2, sc, gains, maes[0], margins, cfg8, members, max(maes))
     assert ok["members_substeps"] == 8 and ok["members_inside"] and ok["long_rk_substeps"] == 8
     assert ok["members_worst_mae_mm"] == pytest.approx(max(maes), rel=1e-9)
-    assert ok["passed"], ok
+    assert ok["passed"] and ok["failed"] == [], ok
     wrong = trust_check(cfg2, sc, gains, maes[0], margins, cfg8, members, 1.01 * max(maes))
     assert wrong["members_rel_diff"] == pytest.approx(1 - 1 / 1.01, rel=1e-6) and not wrong["passed"]
+    assert wrong["failed"] == ["worst member MAE on RK4 x8 off by 0.0099"]  # 1 - 1/1.01
 
 
 def test_trust_check_rejects_a_loop_that_cvodes_takes_out_of_the_domain_after_the_tuning_horizon():
     """PD Kp 46.42, Kd 1 on a 0.2 s paper run: CVODES keeps it ``ok`` for 0.2 s and its RK4 MAE agrees, but a
-    direct CVODES run over 0.4 s ends ``invalid`` (at 0.27 s); the check must fail on that alone."""
+    direct CVODES run over 0.4 s ends ``invalid`` (at 0.27 s); the check must fail on that alone, and say so.
+    Claimed 10 % high, the MAE fails too (off by 1 - 1/1.1); with a 600 mm stroke margin (|y| <= 49.7 mm,
+    which the run exceeds) it is outside the margins."""
     from tuning.tuner import trust_check
 
     sc = Scenario(horizon=0.2)
@@ -368,7 +371,13 @@ def test_trust_check_rejects_a_loop_that_cvodes_takes_out_of_the_domain_after_th
     out = trust_check(loop_config(sc, "pd", "sampled", "rk", 8), sc, list(gains.values()), mae, DesignMargins())
     assert out["status"] == "ok" and out["inside_margins"] and out["rel_diff"] <= 1e-4
     assert out["long_horizon_s"] == pytest.approx(0.4) and out["long_status"] == "invalid"
-    assert not out["passed"]
+    assert not out["passed"] and out["failed"] == ["CVODES over 0.4 s: invalid"]
+    direct = simulate(sc, "pd", gains, **tight)
+    margins = DesignMargins(0.0, 600.0)
+    assert np.max(np.abs(direct.y)) > margins.stroke_limit(sc.params) > 0
+    out = trust_check(loop_config(sc, "pd", "sampled", "rk", 8), sc, list(gains.values()), 1.1 * mae, margins)
+    assert out["failed"] == ["CVODES MAE off by 0.091", "CVODES run ok, outside the margins",
+                             "CVODES over 0.4 s: invalid"]
 
 
 @pytest.mark.slow
@@ -714,7 +723,8 @@ def test_a_start_from_the_tuned_winner_gives_the_same_answer_on_one_worker_and_t
     uset = load_uncertainty("practical")
     members = (sc,) + tuple(corners(sc, uset))
     tasks = [tuner.TuneTask("tuned", space, cfg, (sc,), DesignMargins(), 1, 0, 40, 20),
-             tuner.TuneTask("robust", space, cfg, members, uset.margins, 1, 0, 40, 20, "worst", start_from="tuned")]
+             tuner.TuneTask("robust", space, cfg, members, uset.margins, 1, 0, 40, 20, "worst", start_from="tuned"),
+             tuner.TuneTask("again", space, cfg, (sc,), DesignMargins(), 1, 1, 40, 20, start_from="tuned")]
     want = tuner.tune_many(tasks, SerialExecutor())
     got = tuner.tune_many(tasks, get_executor(2))
 
@@ -730,6 +740,8 @@ def test_a_start_from_the_tuned_winner_gives_the_same_answer_on_one_worker_and_t
     if start[0].inside:
         for member in members:
             _inside_margins(member, start[0].gains, 4, uset.margins)
+    # a nominal set's start keeps its name through the finish's polish and per-sample stage
+    assert [a.start for a in want[2].answers] == [None, "tuned"] and want[2].answers[1].run == 1
 
 
 def test_a_wider_set_of_differentiated_gains_changes_no_value_or_free_derivative():

@@ -8,8 +8,10 @@ For each controller and each gain set asked for (``--sets``, default all):
 - ``robust``: the worst-case (or ``--robust-objective mean``) MAE over an uncertainty set
   (``--robust``, default the built-in ``practical``) with its margins holding for every member of
   the check set (``tuning.uncertainty``: corners plus seeded samples, and the nominal plant and corners on
-  each of the set's moves that then hold still). ADRC's robust set also starts a scenario exchange from
-  the ``tuned`` winner when the run tunes that set (``ROBUST_FROM_TUNED``).
+  each of the set's moves that then hold still).
+
+ADRC's ``tuned_b0`` and ``robust`` also start a local phase from the ``tuned`` winner when the run tunes
+that set (``FROM_TUNED``).
 
 Each set is found by ``tuning.tuner.tune``: ``--runs`` independent global runs (seeded screening
 and CMA-ES over log-gains through the compiled batch path), each refined by SLSQP with exact
@@ -71,16 +73,21 @@ ROBUST_EVALS_FACTOR = {"pd": 0.5, "adrc": 0.25}
 2000 runs by default, the largest single item of work already (its scenario exchange over 194 plants)."""
 ROBUST_RUNS = {"pd": 2, "adrc": 1}
 """Independent global runs of a robust set, at most (``--runs`` caps them)."""
-ROBUST_FROM_TUNED = ("adrc",)
-"""Controllers whose robust set also starts a local phase (scenario exchange) from the winner of their
-``tuned`` set, when the same run tunes it (``tuning.tuner.TuneTask.start_from``). Measured on the paper
-scenario (2026-12-21): ADRC's robust global runs end in different basins on different seeds (worst cases
-213.8, 290.2 and 243.2 mm on seeds 0-2 with two global runs each; on seed 3 both answers went ``invalid``
-over twice the horizon), while the exchange from the nominal ``tuned`` winner (102.577 mm, a slow TD and
-observer with a stiff law) ends at 213.817 mm, certified (KKT 2.4e-6) and trusted, on the check sets of
-seeds 1 and 3 alike, in about 85 s of work: as much as the second global run it replaces. PD's robust
-global runs reach 360.187 mm on every seed, and its start from the ``tuned`` winner (which rides Ps) ended
-infeasible after 70 s of work, so PD has none."""
+FROM_TUNED = ("adrc/tuned_b0", "adrc/robust")
+"""Gain sets (controller/label) that also start a local phase from their controller's ``tuned`` winner, when
+the same run tunes it (``tuning.tuner.TuneTask.start_from``): a continuation from the nominal optimum.
+Measured on the paper scenario (2026-12-21):
+
+- ADRC ``robust``: its global runs end in different basins on different seeds (worst cases 213.8, 290.2 and
+  243.2 mm on seeds 0-2 with two global runs each; on seed 3 both answers went ``invalid`` over twice the
+  horizon). The exchange from the ``tuned`` winner (102.577 mm: a slow TD and observer, a stiff law) ends at
+  213.817 mm, certified (KKT 2.4e-6) and trusted, on the check sets of seeds 1 and 3 alike, in about as much
+  work as a second global run, which it replaces (``ROBUST_RUNS``).
+- ADRC ``tuned_b0``: b0 = 1 is a point of its box, so the start from ``tuned`` can only go down from
+  102.58 mm. On seed 2, whose three global runs ended at 97.3 .. 103.1 mm uncertified, it ends at
+  93.947 mm, certified (KKT 6.1e-5, per-sample stage), against seed 0's 93.917 mm.
+- PD ``robust``: its global runs reach 360.187 mm on every seed; the start from the ``tuned`` winner (which
+  rides Ps) ended infeasible after 70 s of work, so PD has none."""
 ROBUST_MAX_ITER = 150
 """SLSQP iterations per scenario-exchange round of a robust set (each round re-solves from the last)."""
 ROBUST_SAMPLES = 64
@@ -143,8 +150,8 @@ def build_parser() -> OneLineArgumentParser:
                         "(default: the scenario's)")
     p.add_argument("--runs", "--starts", dest="runs", type=starts_type, default=DEFAULT_RUNS, metavar="N",
                    help=f"independent global runs per gain set (default {DEFAULT_RUNS}; the robust sets use "
-                        f"min(N, {ROBUST_RUNS['pd']}) for PD, min(N, {ROBUST_RUNS['adrc']}) for ADRC plus a "
-                        "start from ADRC's tuned winner)")
+                        f"min(N, {ROBUST_RUNS['pd']}) for PD, min(N, {ROBUST_RUNS['adrc']}) for ADRC; ADRC's "
+                        "tuned_b0 and robust also start from its tuned winner)")
     p.add_argument("--evals", type=int_in(1, MAX_EVALS), default=None, metavar="N",
                    help="simulations per global run (default: PD 600, ADRC 8000; the robust sets get half of "
                         "it (PD) or a quarter (ADRC))")
@@ -310,7 +317,7 @@ def run(args, prep, log) -> dict:
             ev = max(1, int(evals * ROBUST_EVALS_FACTOR[ctrl])) if robust else evals
             max_iter = args.max_iter or (ROBUST_MAX_ITER if robust else DEFAULT_MAX_ITER[ctrl])
             tune_cfg = loop_config(sc, ctrl, args.mode, "rk", args.robust_substeps) if robust else cfg
-            start = robust and ctrl in ROBUST_FROM_TUNED and "tuned" in prep["labels"]
+            start = f"{ctrl}/{label}" in FROM_TUNED and "tuned" in prep["labels"]
             log(f"[{label} {ctrl}] tuning {', '.join(space.free)} over {len(members)} plant(s), margins "
                 f"{margins.as_dict()}: {runs} global run(s) of {ev} simulations"
                 + (", and a start from the tuned winner" if start else ""))

@@ -28,7 +28,7 @@ from ehss_sym.io import check_output_set, json_text, run_guarded, write_output_s
 from ehss_sym.progress import PrintLog
 
 from .optimize import build_parser as optimize_parser, prepare, run
-from .tuner import AGREE_RTOL, TRUST_RTOL
+from .tuner import AGREE_RTOL
 
 PROG = "seeds"
 DEFAULT_SEEDS = "0,1,2,3"
@@ -90,7 +90,7 @@ class SeedWinner:
 
 def rejections(search: dict) -> list[str]:
     """Why each answer of one ``searches`` entry of a report was not a winner: outside the margins, or the
-    part of its trust check (``tuning.tuner.trust_check``) that failed."""
+    parts of its trust check that failed (``failed``, as ``tuning.tuner.trust_check`` records them)."""
     out = []
     for a in search.get("answers", []):
         run = f"run {a['run'] + 1}" if a.get("start") is None else f"the {a['start']} start"
@@ -100,18 +100,7 @@ def rejections(search: dict) -> list[str]:
             continue
         if c is None or c.get("passed"):
             continue
-        parts = []
-        if c.get("rel_diff") is None or c["rel_diff"] > TRUST_RTOL:
-            parts.append(f"CVODES MAE off by {c.get('rel_diff')}")
-        if not c.get("inside_margins"):
-            parts.append(f"CVODES run {c.get('status')} or outside the margins")
-        if not c.get("long_inside_margins"):
-            parts.append(f"CVODES over {c.get('long_horizon_s'):g} s: {c.get('long_status')}"
-                         + ("" if c.get("long_status") != "ok" else ", outside the margins"))
-        if c.get("members_inside") is False:
-            parts.append(f"a member re-run on RK4 x{c.get('members_substeps')} leaves the margins")
-        if "members_rel_diff" in c and (c["members_rel_diff"] is None or c["members_rel_diff"] > TRUST_RTOL):
-            parts.append(f"worst member MAE on RK4 x{c.get('members_substeps')} off by {c['members_rel_diff']}")
+        parts = c.get("failed") or []
         out.append(f"{run}: trust check failed ({'; '.join(parts) or 'see flags'})")
     return out
 

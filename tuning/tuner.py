@@ -27,9 +27,9 @@ set (at most MAX_ROUNDS in all). Measured on the paper scenario, ``--seed 2``: t
 answer used to stop there, at 275.9 mm worst case and not certified; with the rounds that follow it
 ends at 243.2 mm (``results/seeds.md``).
 
-A set can also start one local phase from another set's winner (``TuneTask.start_from``; the robust ADRC
-set from the ``tuned`` winner, ``tuning.optimize.ROBUST_FROM_TUNED``): a continuation from the nominal
-optimum, run once that set's finish is in. Its answer competes for the winner like the others, is named
+A set can also start one local phase from another set's winner (``TuneTask.start_from``; ADRC's
+``tuned_b0`` and ``robust`` from the ``tuned`` winner, ``tuning.optimize.FROM_TUNED``): a continuation from
+the nominal optimum, run once that set's finish is in. Its answer competes for the winner like the others, is named
 ``the tuned start`` (``Answer.start``), and is not counted among the independent runs that agree.
 """
 from __future__ import annotations
@@ -189,7 +189,8 @@ def path_deviation(fine, coarse, params) -> dict | None:
 def trust_check(cfg, scenario, gains, mae_mm: float, margins: DesignMargins, check_cfg=None, members=(),
                 worst_mae_mm: float | None = None, compiled: bool = True, executor=None) -> dict:
     """CVODES at rtol 1e-10 agrees to TRUST_RTOL and stays inside, over the tuning horizon and over
-    LONG_FACTOR times it. Also recorded, not tested: ``path_deviation`` of the tuning discretisation
+    LONG_FACTOR times it; ``failed`` names each part that does not hold (empty: ``passed``). Also recorded,
+    not tested: ``path_deviation`` of the tuning discretisation
     (``cfg``) from that CVODES run, and the long horizon on ``check_cfg``'s RK4 (``long_rk_*``).
 
     The long horizon is judged by CVODES, not by the tuner's RK4: on the paper scenario with
@@ -213,7 +214,14 @@ def trust_check(cfg, scenario, gains, mae_mm: float, margins: DesignMargins, che
     rl = simulate(long_sc, ctrl, g, check_cfg.mode, "cvodes", rtol=1e-10, atol=1e-10)
     long_inside, _ = _sim_inside(rl, margins, scenario.params)
     rk = simulate(long_sc, ctrl, g, check_cfg.mode, "rk", substeps=check_cfg.substeps)
-    passed = rel is not None and rel <= TRUST_RTOL and inside and long_inside
+    failed = []
+    if rel is None or rel > TRUST_RTOL:
+        failed.append(f"CVODES MAE off by {'n/a' if rel is None else format(rel, '.2g')}")
+    if not inside:
+        failed.append(f"CVODES run {r.status}" + (", outside the margins" if r.status == "ok" else ""))
+    if not long_inside:
+        failed.append(f"CVODES over {long_sc.horizon:g} s: {rl.status}"
+                      + (", outside the margins" if rl.status == "ok" else ""))
     # the long RK4 run's first samples are the tuning loop's own run when the two loops agree (bit for bit)
     rt = rk if check_cfg == cfg else simulate(scenario, ctrl, g, cfg.mode, "rk", substeps=cfg.substeps)
     out = {"integrator": "cvodes rtol=1e-10", "mae_mm": m, "status": r.status, "rel_diff": rel,
@@ -230,8 +238,12 @@ def trust_check(cfg, scenario, gains, mae_mm: float, margins: DesignMargins, che
         wrel = abs(worst - worst_mae_mm) / worst_mae_mm if known else None
         out.update(members_substeps=check_cfg.substeps, members_worst_mae_mm=worst, members_rel_diff=wrel,
                    members_inside=bool(all(ins)))
-        passed = passed and wrel is not None and wrel <= TRUST_RTOL and all(ins)
-    out["passed"] = bool(passed)
+        if not all(ins):
+            failed.append(f"a member re-run on RK4 x{check_cfg.substeps} leaves the margins")
+        if wrel is None or wrel > TRUST_RTOL:
+            failed.append(f"worst member MAE on RK4 x{check_cfg.substeps} off by "
+                          f"{'n/a' if wrel is None else format(wrel, '.2g')}")
+    out.update(failed=failed, passed=not failed)
     return out
 
 
@@ -479,7 +491,7 @@ def _finish(task: TuneTask, outs, executor, say) -> TuneResult:
             g = GlobalRun(a0.run, -1, space.unit(a0.gains), a0.score, 0, 0, "polish")
             a = _refine(problem, g, members, margins, left, objective, compiled, executor, say, label + " polish")
             if a.score <= a0.score * (1 + 1e-9):
-                a.run = a0.run
+                a.run, a.start = a0.run, a0.start
                 a.iterations += a0.iterations
                 a.certificate.iterations = a.iterations
                 answers[answers.index(a0)] = a
@@ -593,7 +605,7 @@ def _path_answer(task: TuneTask, fine: DesignProblem, answers: list[Answer], a0:
     answers[answers.index(a0)] = Answer(a0.run, gains, cert, maes[0], status[0], True, active_members=[0],
                                         iterations=a0.iterations + r.iterations,
                                         ks_gap=fine.ks_gap(r.values),
-                                        substeps=fine.cfg.substeps)
+                                        substeps=fine.cfg.substeps, start=a0.start)
 
 
 def _winner(task: TuneTask, answers: list[Answer], executor) -> tuple[Answer | None, list[str]]:
@@ -753,11 +765,10 @@ def _start_point(t: TuneTask, job: "RunJob", executor) -> GlobalRun:
     """The pseudo global run of a start from another set's winner: that point (clipped into this set's box)
     and, for a robust set, the members it fares worst on as the first active set (as ``_robust_global``)."""
     u = np.clip(t.space.unit(list(job.start)), 0.0, 1.0)
-    if not t.robust:
-        return GlobalRun(job.run, -1, u, float("nan"), 0, 0, f"start: the {t.start_from} winner")
     stress, worst = _stress(t.cfg, t.members, t.margins, u, t.space, t.compiled, executor)
     g = GlobalRun(job.run, -1, u, worst, 0, 0, f"start: the {t.start_from} winner")
-    g.stress = [0] + stress
+    if t.robust:
+        g.stress = [0] + stress
     return g
 
 
