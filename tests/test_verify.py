@@ -122,3 +122,21 @@ def test_verify_bad_out_is_bad_input(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--out" in err[0]
     assert not (tmp_path / "nope").exists()
+
+
+def test_the_report_says_which_winner_came_from_the_tuned_start_and_not_from_a_run():
+    """``tuning_lines`` on two hand-made rows: the one found by ``the tuned start`` says so in its agreement
+    cell and in the paragraph after the table, and is not called "reached by one independent run"; the one
+    found by run 2 (1 of 3 runs) is."""
+    from tuning.verify import tuning_lines
+
+    base = {"controller": "adrc", "mae_mm": 100.0, "worst_mae_mm": None, "converged": True, "optimality": 1e-6,
+            "tolerance": 1e-4, "termination": "converged", "probe": None, "path": None, "path_pressure": None,
+            "path_y": None, "path_at": None, "path_substeps": None}
+    rows = [dict(base, label="tuned_b0", agreement={"runs": 3, "within_0.5%": 1}, found_by="run 2"),
+            dict(base, label="robust", agreement={"runs": 2, "within_0.5%": 0}, found_by="the tuned start")]
+    text = "\n".join(tuning_lines(rows))
+    assert "| adrc | robust | 100 | converged, KKT 1.0e-06 <= 1e-04 | 0/2; found by the tuned start | n/a |" in text
+    assert "| adrc | tuned_b0 | 100 | converged, KKT 1.0e-06 <= 1e-04 | 1/3 | n/a |" in text
+    assert "Reached by one independent run only: adrc tuned_b0." in text
+    assert "not by an independent run: adrc robust (" in text

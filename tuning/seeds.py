@@ -164,8 +164,8 @@ def markdown(report: dict) -> str:
              f"Each seed is a whole `{report['command_per_seed']}` run. A cell is that seed's winner: the MAE "
              "[mm] (for `robust`, the worst-case MAE over the uncertainty set), `c` when certified converged, "
              "and how many of the seed's global runs agree with it (`tuned start` when the winner came from the "
-             "local phase started at the `tuned` winner, not from a global run). A set has a result when every seed reaches the "
-             f"best value within {100 * AGREE_RTOL:g} %.", "",
+             "local phase started at the `tuned` winner, not from a global run). A set has a result when every "
+             f"seed reaches the best value within {100 * AGREE_RTOL:g} %.", "",
              "| controller | label | " + " | ".join(f"seed {s}" for s in seeds)
              + f" | seeds within {100 * AGREE_RTOL:g} % | certified |",
              "|---|---|" + "---|" * len(seeds) + "---|---|"]
@@ -175,7 +175,8 @@ def markdown(report: dict) -> str:
             v = w["value_mm"]
             by = w.get("found_by") or ""
             by = f", {by[4:]}" if by.startswith("the ") else ""
-            cells.append("n/a" if v is None else f"{v:.4f}{' c' if w['converged'] else ''} ({w['runs_within_0.5%']}{by})")
+            cells.append("n/a" if v is None
+                         else f"{v:.4f}{' c' if w['converged'] else ''} ({w['runs_within_0.5%']}{by})")
         lines.append(f"| {r['controller']} | {r['label']} | " + " | ".join(cells)
                      + f" | {r['seeds_within_0.5%']}/{r['of']} | {r['certified']}/{r['of']} |")
     lines += ["", "## Verdict", ""]

@@ -29,8 +29,8 @@ ends at 243.2 mm (``results/seeds.md``).
 
 A set can also start one local phase from another set's winner (``TuneTask.start_from``; ADRC's
 ``tuned_b0`` and ``robust`` from the ``tuned`` winner, ``tuning.optimize.FROM_TUNED``): a continuation from
-the nominal optimum, run once that set's finish is in. Its answer competes for the winner like the others, is named
-``the tuned start`` (``Answer.start``), and is not counted among the independent runs that agree.
+the nominal optimum, run once that set's finish is in. Its answer competes for the winner like the others,
+is named ``the tuned start`` (``Answer.start``), and is not counted among the independent runs that agree.
 """
 from __future__ import annotations
 
@@ -190,8 +190,8 @@ def trust_check(cfg, scenario, gains, mae_mm: float, margins: DesignMargins, che
                 worst_mae_mm: float | None = None, compiled: bool = True, executor=None) -> dict:
     """CVODES at rtol 1e-10 agrees to TRUST_RTOL and stays inside, over the tuning horizon and over
     LONG_FACTOR times it; ``failed`` names each part that does not hold (empty: ``passed``). Also recorded,
-    not tested: ``path_deviation`` of the tuning discretisation
-    (``cfg``) from that CVODES run, and the long horizon on ``check_cfg``'s RK4 (``long_rk_*``).
+    not tested: ``path_deviation`` of the tuning discretisation (``cfg``) from that CVODES run, and the
+    long horizon on ``check_cfg``'s RK4 (``long_rk_*``).
 
     The long horizon is judged by CVODES, not by the tuner's RK4: on the paper scenario with
     ``--controller adrc --sets tuned --seed 1`` the certified 102.578 mm answer ran 10 s on RK4 x8 to
@@ -272,7 +272,7 @@ class TuneTask:
     """Label of another set of this controller, earlier in the same ``tune_many`` call, whose winner also
     starts a local phase of this set (after that set's finish; none if it has no winner). Its answer
     competes for the winner but is not an independent run: ``TuneResult.agreement`` does not count it.
-    ``tuning.optimize`` gives the robust sets ``tuned`` (module docstring)."""
+    ``tuning.optimize`` gives ADRC's ``tuned_b0`` and ``robust`` ``tuned`` (``tuning.optimize.FROM_TUNED``)."""
 
     @property
     def robust(self) -> bool:
@@ -375,10 +375,9 @@ def _schedule(tasks, jobs, sources, executor, task_log, say) -> list[TuneResult]
     """``tune_many`` on several workers: at most ``workers`` items at a time, the next one taken from the
     x32 builds, then the finishes that are ready, then the starts from another set's winner (``sources``:
     task -> the task it starts from; each one queued when that set's finish is in), then the runs
-    (longest first). A nominal set's x32
-    kernels are built as soon as one of its runs ends with an answer inside the margins that is not
-    certified (only then can its finish run the per-sample stage: a set whose runs all certify, PD on
-    the paper scenario, never builds them). A set's finish is ready when its runs and that build are
+    (longest first). A nominal set's x32 kernels are built as soon as one of its runs ends with an answer
+    inside the margins that is not certified (only then can its finish run the per-sample stage: a set
+    whose runs all certify, PD on the paper scenario, never builds them). A set's finish is ready when its runs and that build are
     done; it runs in a worker with the serial executor (its member batches in that worker) and hands
     back its log lines when ``task_log`` cannot print them there."""
     builds: list = []

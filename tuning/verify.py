@@ -276,7 +276,7 @@ def tuning_outcomes(report: dict) -> list[dict]:
                      "worst_mae_mm": s.get("worst_mae_mm"), "converged": cert.get("converged"),
                      "optimality": cert.get("optimality"), "tolerance": cert.get("tolerance"),
                      "termination": s.get("termination"), "agreement": s.get("agreement"),
-                     "probe": cert.get("probe"), "path": cert.get("path"),
+                     "found_by": s.get("found_by"), "probe": cert.get("probe"), "path": cert.get("path"),
                      "path_pressure": None if not dev else max(dev["P1_over_span"], dev["P2_over_span"]),
                      "path_y": None if not dev else dev["y_over_stroke"],
                      "path_at": None if not dev else f"{dev['worst']} at {dev['worst_t_s']:.3f} s",
@@ -301,6 +301,8 @@ def tuning_lines(rows: list[dict]) -> list[str]:
             cert = f"**NOT converged** ({r['termination']}), KKT {opt}" + probe_text(r["probe"]) + path_text(r["path"])
         a = r["agreement"]
         agree = "n/a" if not a else f"{a['within_0.5%']}/{a['runs']}"
+        if _started(r):
+            agree += f"; found by {r['found_by']}"
         path = "n/a" if r["path_pressure"] is None else \
             f"x{r['path_substeps']}: {r['path_pressure']:.1e}, {r['path_y']:.1e} ({r['path_at']})"
         L.append(f"| {r['controller']} | {r['label']} | {mae} | {cert} | {agree} | {path} |")
@@ -308,11 +310,21 @@ def tuning_lines(rows: list[dict]) -> list[str]:
               "trajectory near the stroke end (the answer still stands: its CVODES run stays in the domain). "
               "See `tuning.optimize.TUNING_SUBSTEPS` and issue 8's note."]
     once = [f"{r['controller']} {r['label']}" for r in rows if r["agreement"] and r["agreement"]["runs"] > 1
-            and r["agreement"]["within_0.5%"] < 2]
+            and r["agreement"]["within_0.5%"] < 2 and not _started(r)]
     if once:
         L += ["", f"Reached by one independent run only: {', '.join(once)}. Their MAE is the best value found once, "
                   "an upper bound on what the gains can do, not yet a reproduced optimum."]
+    started = [f"{r['controller']} {r['label']}" for r in rows if _started(r)]
+    if started:
+        L += ["", f"Found by the local phase started at the `tuned` winner, not by an independent run: "
+                  f"{', '.join(started)} (`tuning.optimize.FROM_TUNED`). Whether it holds on other seeds: "
+                  "`results/seeds.md` (`python -m tuning.seeds`)."]
     return L + [""]
+
+
+def _started(row: dict) -> bool:
+    """The winner came from a start at another set's winner (``found_by`` ``the tuned start``), not a run."""
+    return bool(row.get("found_by")) and not str(row["found_by"]).startswith("run ")
 
 
 def tuned_gains(report: dict, controller: str):
