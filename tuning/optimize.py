@@ -83,8 +83,8 @@ Measured on the paper scenario (2026-12-21):
   horizon). The exchange from the ``tuned`` winner (102.577 mm: a slow TD and observer, a stiff law) ends at
   213.817 mm, certified (KKT 2.4e-6) and trusted, on the check sets of seeds 1 and 3 alike, in about as much
   work as a second global run, which it replaces (``ROBUST_RUNS``).
-- ADRC ``tuned_b0``: b0 = 1 is a point of its box, so the start from ``tuned`` can only go down from
-  102.58 mm. On seed 2, whose three global runs ended at 97.3 .. 103.1 mm uncertified, it ends at
+- ADRC ``tuned_b0``: b0 = 1 is a point of its box, so the start from ``tuned`` begins where that set ended
+  (102.58 mm, on the finer RK4 x32). On seed 2, whose three global runs ended at 97.3 .. 103.1 mm uncertified, it ends at
   93.947 mm, certified (KKT 6.1e-5, per-sample stage), against seed 0's 93.917 mm.
 - PD ``robust``: its global runs reach 360.187 mm on every seed; the start from the ``tuned`` winner (which
   rides Ps) ended infeasible after 70 s of work, so PD has none."""
