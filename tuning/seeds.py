@@ -174,7 +174,7 @@ def markdown(report: dict) -> str:
         for w in r["seeds"]:
             v = w["value_mm"]
             by = w.get("found_by") or ""
-            by = f", {by[4:]}" if by.startswith("the ") else ""
+            by = f", {by.removeprefix('the ')}" if by.startswith("the ") else ""
             cells.append("n/a" if v is None
                          else f"{v:.4f}{' c' if w['converged'] else ''} ({w['runs_within_0.5%']}{by})")
         lines.append(f"| {r['controller']} | {r['label']} | " + " | ".join(cells)

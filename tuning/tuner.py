@@ -728,23 +728,22 @@ def run_job(item, executor=None) -> tuple[GlobalRun, "Answer | None", float]:
             g = _start_point(t, job, executor)
             say(f"[{label} {ctrl}] run {r + 1}: the local phase starts from the {t.start_from} winner "
                 f"({'feasible' if g.feasible else 'infeasible'} on this set's plants)")
-            a = _refine(t.problem(executor=executor if t.robust else None), g, t.members, t.margins, t.run_iter,
-                        t.objective, t.compiled, executor, say, label)
-            a.start = t.start_from
-            return g, a, time.perf_counter() - t0
-        if t.robust:
-            g = _robust_global(t.space, t.cfg, t.members, t.margins, r, t.seed, t.max_evals, t.compiled, executor,
-                               glog)
         else:
-            ev = Evaluator(t.space, t.cfg, t.run_members, t.margins, t.compiled, executor)
-            g = global_run(ev, r, t.seed, t.max_evals, x0=t.x0 if r == 0 else None, log=glog,
-                           sigma0=SIGMA0_BY_CONTROLLER.get(ctrl, SIGMA0))
-        say(f"[{label} {ctrl}] global run {r + 1}/{t.runs}: {g.generations} generations, {g.evaluations} runs, "
-            f"best {g.best_fitness:.4f} mm ({'feasible' if g.feasible else 'infeasible'}), CMA-ES stop: {g.stop}")
-        if not g.feasible:
-            return g, None, time.perf_counter() - t0
+            if t.robust:
+                g = _robust_global(t.space, t.cfg, t.members, t.margins, r, t.seed, t.max_evals, t.compiled,
+                                   executor, glog)
+            else:
+                ev = Evaluator(t.space, t.cfg, t.run_members, t.margins, t.compiled, executor)
+                g = global_run(ev, r, t.seed, t.max_evals, x0=t.x0 if r == 0 else None, log=glog,
+                               sigma0=SIGMA0_BY_CONTROLLER.get(ctrl, SIGMA0))
+            say(f"[{label} {ctrl}] global run {r + 1}/{t.runs}: {g.generations} generations, {g.evaluations} "
+                f"runs, best {g.best_fitness:.4f} mm ({'feasible' if g.feasible else 'infeasible'}), CMA-ES stop: "
+                f"{g.stop}")
+            if not g.feasible:
+                return g, None, time.perf_counter() - t0
         problem = t.problem(executor=executor if t.robust else None)
         a = _refine(problem, g, t.members, t.margins, t.run_iter, t.objective, t.compiled, executor, say, label)
+        a.start = None if job.start is None else t.start_from
     return g, a, time.perf_counter() - t0
 
 
