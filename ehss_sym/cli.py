@@ -28,7 +28,8 @@ from .gains import CONTROLLERS, GAIN_NAMES, default_gains, gains_dict, parse_gai
 from .controllers import MODES
 from .integrators import DEFAULT_RTOL, DEFAULT_SUBSTEPS, INTEGRATORS, SIMULATE_INTEGRATOR
 from .io import (OneLineArgumentParser, atomic_target, captured_output, interrupt_message, json_text, one_line,
-                 output_kind, run_interrupt_cleanups, terminate_as_interrupt, write_atomic)
+                 output_kind, reraise_interrupt, run_interrupt_cleanups, terminate_as_interrupt,
+                 write_atomic)
 from .scenario import PRESETS, load_scenario
 
 PROG = "simulate"
@@ -264,6 +265,7 @@ def run(args: argparse.Namespace, kwargs: dict) -> None:
             start = time.perf_counter()
             result = simulate(**kwargs)
             wall = time.perf_counter() - start
+        reraise_interrupt()  # a Ctrl-C that CVODES absorbed as a recoverable failure and stepped past
     finally:
         if debug_enabled() and cap is not None and cap.text:
             sys.stderr.write(cap.text)

@@ -193,6 +193,7 @@ def atomic_target(path: str | os.PathLike, suffix: str | None = None):
         os.close(fd)
         try:
             yield tmp
+            reraise_interrupt()
             with open(tmp, "rb") as fh:
                 data = fh.read()
             _write_direct(text, data)
@@ -206,6 +207,7 @@ def atomic_target(path: str | os.PathLike, suffix: str | None = None):
     os.close(fd)
     try:
         yield tmp
+        reraise_interrupt()  # a Ctrl-C/SIGTERM that a CasADi call swallowed: the target stays as it was
         os.chmod(tmp, _new_file_mode(target))
         os.replace(tmp, target)
     except BaseException:
@@ -564,6 +566,7 @@ def terminate_as_interrupt():
     try:
         yield
     finally:
+        _RAISED.clear()  # an interrupt of this body is not one of the next write outside it
         for s, handler in old.items():
             signal.signal(s, signal.SIG_DFL if handler is None else handler)
 

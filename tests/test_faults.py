@@ -696,6 +696,51 @@ def test_a_signal_during_a_cvodes_run_exits_130_and_writes_nothing(tmp_path, sig
     assert list(tmp_path.iterdir()) == []
 
 
+def _swallowed_interrupt():
+    """What CasADi does with a Ctrl-C inside CVODES's right-hand side: our handler runs (and records it),
+    CasADi catches the KeyboardInterrupt, CVODES takes it for a recoverable failure and steps on."""
+    try:
+        signal.raise_signal(signal.SIGINT)
+    except KeyboardInterrupt:
+        pass
+
+
+def test_a_ctrl_c_that_cvodes_stepped_past_still_exits_130_and_writes_nothing(tmp_path, monkeypatch, capsys):
+    """The subprocess test above failed once in CI with exit 0: the signal reached a check whose failure
+    CVODES recovered from, the run finished 'ok' and wrote its JSON. Here the swallow is deterministic."""
+    import ehss_sym.simulation as sim
+
+    real = sim.simulate
+
+    def absorbing(**kw):
+        _swallowed_interrupt()
+        return real(**kw)
+
+    monkeypatch.setattr(sim, "simulate", absorbing)
+    target = tmp_path / "r.json"
+    code, _, err = run_cli(capsys, *FAST, "--json", target)
+    assert code == 130, err
+    one_error_line(err, "simulate: error: interrupted")
+    assert list(tmp_path.iterdir()) == []
+    code, out, err = run_cli(capsys, *FAST)  # no output file: still not a normal end
+    assert code == 130 and "status" not in out, (out, err)
+
+
+def test_a_single_file_write_after_a_swallowed_interrupt_replaces_nothing(tmp_path):
+    target = tmp_path / "keep.txt"
+    target.write_text("old")
+    with eio.terminate_as_interrupt():
+        _swallowed_interrupt()
+        with pytest.raises(KeyboardInterrupt):
+            eio.write_atomic(target, "new")
+    assert target.read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.txt"]
+    with eio.terminate_as_interrupt():  # swallowed and never re-raised inside: not carried past the body
+        _swallowed_interrupt()
+    eio.write_atomic(target, "new")
+    assert target.read_text() == "new"
+
+
 def _sigint_of_worker(_):
     return signal.getsignal(signal.SIGINT) == signal.SIG_IGN
 

@@ -159,6 +159,11 @@ def test_report_has_the_required_fields(pd_run):
     for key in ("scenario", "mode", "integrator", "horizon_s", "runs", "seed", "sets"):
         assert key in report["settings"]
     assert "versions" in report and "wall_time_s" in report
+    import numpy
+    import threadpoolctl
+    blas = [i for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"]
+    assert report["versions"]["numpy"] == numpy.__version__
+    assert not blas or blas[0]["architecture"] in report["versions"]["machine"]  # the kernels that rounded it
     search = report["searches"]["pd/tuned"]
     assert len(search["global_runs"]) == 2 and all(g["stop"] for g in search["global_runs"])
     assert all(a["certificate"]["reason"] for a in search["answers"])
@@ -798,7 +803,7 @@ def test_a_wider_set_of_differentiated_gains_changes_no_value_or_free_derivative
 @pytest.mark.parametrize("reasons, rounds", [
     (["iteration limit", "iteration limit", "converged"], 3),  # out of iterations, nothing to add: go on
     (["kkt residual above tolerance"], 1),  # stopped for another reason: that is the answer
-    (["iteration limit"] * 20, 8),  # never more than MAX_ROUNDS
+    (["iteration limit"] * 20, 12),  # never more than MAX_ROUNDS
 ])
 def test_the_exchange_goes_on_after_a_round_that_ran_out_of_iterations(monkeypatch, reasons, rounds):
     """Scenario exchange with stand-in solves: every member stays inside and the worst is active, so no
@@ -811,7 +816,7 @@ def test_the_exchange_goes_on_after_a_round_that_ran_out_of_iterations(monkeypat
     from tuning.local import Certificate, LocalResult
     from tuning.problem import Values
 
-    assert tuner.MAX_ROUNDS == 8
+    assert tuner.MAX_ROUNDS == 12
     starts, actives = [], []
 
     def solve(problem, u, active, max_iter, kind, call_iter):

@@ -19,14 +19,11 @@ nothing written); 1 internal failure; 130 interrupted.
 from __future__ import annotations
 
 import json
-import math
 import os
 import sys
-import platform
 import time
 from dataclasses import asdict, replace
 
-import casadi
 import numpy as np
 
 from ehss_sym.cli import MAX_TUNING_SAMPLES, _positive_float, _positive_int, check_run_size, debug_enabled
@@ -35,6 +32,7 @@ from ehss_sym.gains import make_gains
 from ehss_sym.io import OneLineArgumentParser, json_text, run_guarded, write_atomic
 from ehss_sym.margins import PROFILES, DesignMargins
 from ehss_sym.progress import PrintLog
+from ehss_sym.provenance import versions
 from ehss_sym.scenario import PRESETS, Scenario, load_scenario
 from ehss_sym.simulation import simulate
 
@@ -336,7 +334,7 @@ def main(argv: list[str] | None = None) -> int:
             "profiles": out_profiles,
             "gain_sets": sets,
             "gain_sets_comparable": same,
-            "versions": {"python": platform.python_version(), "casadi": casadi.__version__, "numpy": np.__version__},
+            "versions": versions(),
             "wall_time_s": round(time.perf_counter() - t0, 1),
         }
         data = json_text(report)

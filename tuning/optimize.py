@@ -23,16 +23,12 @@ Exit status: 0 done (even if no certified gains were found: the report says so);
 """
 from __future__ import annotations
 
-import math
 import os
-import platform
 import sys
 import time
 from dataclasses import replace
 
-import casadi
 import numpy as np
-import scipy
 
 from ehss_sym.cli import (MAX_SUBSTEPS, MAX_TUNING_SAMPLES, SEED_MAX, _positive_float, _positive_int,
                           check_run_size, debug_enabled, float_in, horizon_type, int_in, max_iter_type, seed_type,
@@ -44,6 +40,7 @@ from ehss_sym.io import OneLineArgumentParser, check_output_set, json_text, run_
 from ehss_sym.linearize import loop_spectral_radius
 from ehss_sym.margins import DesignMargins
 from ehss_sym.progress import PrintLog
+from ehss_sym.provenance import versions
 from ehss_sym.scenario import PRESETS, Scenario, load_scenario
 from ehss_sym.simulation import loop_config, simulate
 
@@ -377,8 +374,7 @@ def run(args, prep, log) -> dict:
         "gain_sets": gain_sets,
         "searches": searches,
         "flags": flags,
-        "versions": {"python": platform.python_version(), "casadi": casadi.__version__,
-                     "numpy": np.__version__, "scipy": scipy.__version__},
+        "versions": versions(),
         "wall_time_s": round(time.perf_counter() - t_start, 2),
     }
     attach_limit_ratios(report, os.path.join(args.out, "limit.json"))

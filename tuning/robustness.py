@@ -39,12 +39,9 @@ import io
 import json
 import math
 import os
-import platform
-import sys
 import time
 from dataclasses import dataclass
 
-import casadi
 import numpy as np
 
 from ehss_sym import batch as ebatch
@@ -59,6 +56,7 @@ from ehss_sym.gains import CONTROLLERS, gains_dict, gains_vector, make_gains
 from ehss_sym.margins import DesignMargins
 from ehss_sym.overrides import apply_overrides, parse_overrides
 from ehss_sym.progress import PrintLog
+from ehss_sym.provenance import versions
 from ehss_sym.reference import SINE
 from ehss_sym.scenario import PRESETS, Scenario, load_scenario
 from ehss_sym.simulation import loop_config
@@ -454,7 +452,7 @@ def build_report(args, prep, values, records, references: list[dict], gains_labe
         "mae_percentiles_over": "runs that finished the horizon (status ok or left_domain)",
         "gain_sets": entries,
         "other_references": {"plant": "nominal", "margins": "the uncertainty set's", "runs": references},
-        "versions": {"python": platform.python_version(), "casadi": casadi.__version__, "numpy": np.__version__},
+        "versions": versions(),
     }
 
 

@@ -60,9 +60,14 @@ TRUST_RTOL = 1e-4
 """MAE agreement required between the tuning integrator (RK4) and CVODES at rtol 1e-10."""
 LONG_FACTOR = 2.0
 """The winner is re-simulated over this many tuning horizons and must stay inside the margins."""
-MAX_ROUNDS = 8
+MAX_ROUNDS = 12
 """Scenario-exchange rounds of robust tuning, each a local phase of at most ``max_iter`` iterations (a round
-on the same active set, after one that ran out of iterations, counts)."""
+on the same active set, after one that ran out of iterations, counts). Measured on 2026-12-22, paper
+scenario: ADRC ``robust``'s start from the ``tuned`` winner ended in round 8, 8 and 6 on seeds 0, 2 and 3
+(certified, every member inside), and on seed 1 the limit of 8 stopped it with 25 active members and
+193/194 inside, so that seed had no winner. The exchange ends as soon as no member is added and the round
+did not run out of iterations, so a run that ends by round 8 is the same with 12 (seed 0's default run:
+the same bits)."""
 ROBUST_CALL_ITER = 25
 """SLSQP iterations per call in the exchange rounds (``tuning.local.CALL_ITER`` is 200 for one plant).
 Measured on the ADRC robust set: with calls of 200 (and 240 iterations shared by the rounds) both

@@ -20,11 +20,9 @@ import io
 import json
 import math
 import os
-import platform
 import tempfile
 import time
 
-import casadi
 import numpy as np
 
 from ehss_sym.batch import batch_metrics
@@ -35,6 +33,7 @@ from ehss_sym.gains import CONTROLLERS
 from ehss_sym.io import OneLineArgumentParser, Terminated, check_output_set, json_text, run_guarded, write_output_set
 from ehss_sym.linearize import loop_spectral_radius
 from ehss_sym.progress import PrintLog
+from ehss_sym.provenance import versions
 from ehss_sym.scenario import preset
 from ehss_sym.simulation import simulate
 
@@ -578,7 +577,7 @@ def run(args, log) -> dict:
         "landscape": land,
         "explanatory": expl,
         "figures": figs,
-        "versions": {"python": platform.python_version(), "casadi": casadi.__version__, "numpy": np.__version__},
+        "versions": versions(),
     }
     # issue 9: the plant's limit (limit.json), what reproduces the paper, the extra claims (claims_extra.json)
     log("hypotheses about the paper's numbers")

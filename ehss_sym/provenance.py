@@ -1,0 +1,70 @@
+"""What a generated result was computed with: library versions and the machine's arithmetic.
+
+The commands that write ``results/`` record :func:`versions` in their JSON. The same inputs and seed
+give the same bits on any number of workers and BLAS threads, but not on any CPU. OpenBLAS picks its
+kernels by CPU at load time (``DYNAMIC_ARCH``), and glibc picks its ``exp``/``pow`` variants by the CPU's
+features (FMA or not). Each of these rounds some results differently in the last bit, and a long search
+(CMA-ES over thousands of simulations, hundreds of SQP steps) carries that bit into a different path.
+Measured with ``python -m tuning.optimize --controller pd`` on one machine: ``OPENBLAS_CORETYPE=Sandybridge``
+or ``GLIBC_TUNABLES=glibc.cpu.hwcaps=-AVX2_Usable,-FMA_Usable,...`` each moved PD ``tuned``'s Kp from
+47.646248 to 47.646496 / 47.646428; ``NPY_DISABLE_CPU_FEATURES`` did not move it. The ``machine`` entry
+names these so a difference between two machines can be traced.
+"""
+from __future__ import annotations
+
+import platform
+
+
+def _cpu_model() -> str:
+    """The CPU's model name (Linux ``/proc/cpuinfo``; else what ``platform`` knows)."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.partition(":")[2].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def _simd() -> str:
+    """The widest x86 vector extension the CPU reports (what OpenBLAS and glibc dispatch on), or ''."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as fh:
+            flags = next((ln.split(":", 1)[1].split() for ln in fh if ln.startswith("flags")), [])
+    except OSError:
+        return ""
+    for name in ("avx512f", "avx2", "avx", "sse4_2"):
+        if name in flags:
+            return name + (" fma" if "fma" in flags else "")
+    return ""
+
+
+def _blas() -> str:
+    """numpy's BLAS and the kernels it chose on this CPU (``threadpoolctl``), e.g. 'openblas 0.3.31 Haswell'."""
+    import numpy  # noqa: F401  (loads the BLAS that threadpoolctl then reports)
+    from threadpoolctl import threadpool_info
+
+    libs = [i for i in threadpool_info() if i.get("user_api") == "blas"]
+    if not libs:
+        return "unknown BLAS"
+    i = libs[0]
+    return " ".join(str(x) for x in (i.get("internal_api"), i.get("version"), i.get("architecture")) if x)
+
+
+def machine() -> str:
+    """One line naming what decides the last bits here: CPU, vector extensions, BLAS kernels, C library."""
+    libc = " ".join(x for x in platform.libc_ver() if x) or platform.system()
+    simd = _simd()
+    cpu = f"{_cpu_model()} ({platform.machine()}{', ' + simd if simd else ''})"
+    return f"{cpu}; BLAS {_blas()}; {libc}"
+
+
+def versions() -> dict[str, str]:
+    """Python, CasADi, numpy and scipy versions and :func:`machine`, for a result's ``versions`` entry."""
+    import casadi
+    import numpy
+    import scipy
+
+    return {"python": platform.python_version(), "casadi": casadi.__version__, "numpy": numpy.__version__,
+            "scipy": scipy.__version__, "machine": machine()}
