@@ -41,11 +41,16 @@ def _simd() -> str:
 
 
 def _blas() -> str:
-    """numpy's BLAS and the kernels it chose on this CPU (``threadpoolctl``), e.g. 'openblas 0.3.31 Haswell'."""
+    """numpy's BLAS and the kernels it chose on this CPU (``threadpoolctl``), e.g. 'openblas 0.3.31 Haswell'.
+
+    scipy bundles an OpenBLAS of its own (0.3.30 beside numpy's 0.3.31 here), and which of the two
+    ``threadpool_info`` lists first depends on which was loaded first; numpy's is named, by its path,
+    so the entry is the same in every process (scipy's picks its kernels by the same CPU detection)."""
     import numpy  # noqa: F401  (loads the BLAS that threadpoolctl then reports)
     from threadpoolctl import threadpool_info
 
-    libs = [i for i in threadpool_info() if i.get("user_api") == "blas"]
+    libs = sorted((i for i in threadpool_info() if i.get("user_api") == "blas"),
+                  key=lambda i: ("numpy" not in str(i.get("filepath", "")), str(i.get("filepath", ""))))
     if not libs:
         return "unknown BLAS"
     i = libs[0]

@@ -161,12 +161,28 @@ def test_report_has_the_required_fields(pd_run):
     assert "versions" in report and "wall_time_s" in report
     import numpy
     import threadpoolctl
-    blas = [i for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"]
+    blas = [i for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas" and "numpy" in i["filepath"]]
     assert report["versions"]["numpy"] == numpy.__version__
-    assert not blas or blas[0]["architecture"] in report["versions"]["machine"]  # the kernels that rounded it
+    assert not blas or f"{blas[0]['version']} {blas[0]['architecture']}" in report["versions"]["machine"]
     search = report["searches"]["pd/tuned"]
     assert len(search["global_runs"]) == 2 and all(g["stop"] for g in search["global_runs"])
     assert all(a["certificate"]["reason"] for a in search["answers"])
+
+
+def test_the_machine_entry_names_numpys_blas_whichever_was_loaded_first(monkeypatch):
+    """scipy's own OpenBLAS may be listed first (load order); the entry must not change with it, or the
+    tables of two runs differ (it did: test_tables_do_not_depend_on_blas_threads_or_workers failed)."""
+    import threadpoolctl
+
+    from ehss_sym import provenance
+
+    numpy_blas = {"user_api": "blas", "internal_api": "openblas", "version": "0.3.31", "architecture": "Zen",
+                  "filepath": "/x/site-packages/numpy.libs/libscipy_openblas64_.so"}
+    scipy_blas = {"user_api": "blas", "internal_api": "openblas", "version": "0.3.30", "architecture": "Haswell",
+                  "filepath": "/x/site-packages/scipy.libs/libscipy_openblas.so"}
+    for order in ([scipy_blas, numpy_blas], [numpy_blas, scipy_blas]):
+        monkeypatch.setattr(threadpoolctl, "threadpool_info", lambda order=order: list(order))
+        assert "BLAS openblas 0.3.31 Zen;" in provenance.machine()
 
 
 def test_resimulating_the_tables_gains_with_the_command_reproduces_the_mae(pd_run, tmp_path, capsys):
