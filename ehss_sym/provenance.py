@@ -15,29 +15,24 @@ from __future__ import annotations
 import platform
 
 
-def _cpu_model() -> str:
-    """The CPU's model name (Linux ``/proc/cpuinfo``; else what ``platform`` knows)."""
+def _cpu() -> str:
+    """The CPU's model name and the widest x86 vector extension it reports (what OpenBLAS and glibc
+    dispatch on), from Linux's ``/proc/cpuinfo``; else what ``platform`` knows."""
+    model, flags = "", []
     try:
         with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as fh:
             for line in fh:
-                if line.startswith("model name"):
-                    return line.partition(":")[2].strip()
+                key, _, value = line.partition(":")
+                if key.strip() == "model name" and not model:
+                    model = value.strip()
+                elif key.strip() == "flags" and not flags:
+                    flags = value.split()
     except OSError:
         pass
-    return platform.processor() or "unknown CPU"
-
-
-def _simd() -> str:
-    """The widest x86 vector extension the CPU reports (what OpenBLAS and glibc dispatch on), or ''."""
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as fh:
-            flags = next((ln.split(":", 1)[1].split() for ln in fh if ln.startswith("flags")), [])
-    except OSError:
-        return ""
-    for name in ("avx512f", "avx2", "avx", "sse4_2"):
-        if name in flags:
-            return name + (" fma" if "fma" in flags else "")
-    return ""
+    simd = next((f for f in ("avx512f", "avx2", "avx", "sse4_2") if f in flags), "")
+    if simd and "fma" in flags:
+        simd += " fma"
+    return f"{model or platform.processor() or 'unknown CPU'} ({platform.machine()}{', ' + simd if simd else ''})"
 
 
 def _blas() -> str:
@@ -60,9 +55,7 @@ def _blas() -> str:
 def machine() -> str:
     """One line naming what decides the last bits here: CPU, vector extensions, BLAS kernels, C library."""
     libc = " ".join(x for x in platform.libc_ver() if x) or platform.system()
-    simd = _simd()
-    cpu = f"{_cpu_model()} ({platform.machine()}{', ' + simd if simd else ''})"
-    return f"{cpu}; BLAS {_blas()}; {libc}"
+    return f"{_cpu()}; BLAS {_blas()}; {libc}"
 
 
 def versions() -> dict[str, str]:
