@@ -553,12 +553,16 @@ def terminate_as_interrupt():
     and both are remembered for :func:`reraise_interrupt`.
 
     Main thread only; the previous handlers are restored afterwards. A SIGINT that is ignored (a
-    background job, a worker process) stays ignored.
+    background job, a worker process) stays ignored. The outermost one forgets the remembered
+    interrupt on entry and on exit, so it never fails a later write outside (a notebook); a nested one
+    (``verify`` running ``optimize.main``) leaves what the outer body has remembered alone.
     """
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    _RAISED.clear()
+    outermost = signal.getsignal(signal.SIGTERM) is not _raise_terminated
+    if outermost:
+        _RAISED.clear()
     old = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
     signal.signal(signal.SIGTERM, _raise_terminated)
     if old[signal.SIGINT] is signal.default_int_handler:
@@ -566,7 +570,8 @@ def terminate_as_interrupt():
     try:
         yield
     finally:
-        _RAISED.clear()  # an interrupt of this body is not one of the next write outside it
+        if outermost:
+            _RAISED.clear()
         for s, handler in old.items():
             signal.signal(s, signal.SIG_DFL if handler is None else handler)
 

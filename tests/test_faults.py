@@ -735,6 +735,12 @@ def test_a_single_file_write_after_a_swallowed_interrupt_replaces_nothing(tmp_pa
             eio.write_atomic(target, "new")
     assert target.read_text() == "old"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.txt"]
+    with eio.terminate_as_interrupt():
+        _swallowed_interrupt()
+        with eio.terminate_as_interrupt():  # a nested body (verify's optimize.main) keeps the outer's
+            pass
+        with pytest.raises(KeyboardInterrupt):
+            eio.reraise_interrupt()
     with eio.terminate_as_interrupt():  # swallowed and never re-raised inside: not carried past the body
         _swallowed_interrupt()
     eio.write_atomic(target, "new")
