@@ -315,3 +315,63 @@ def test_path_sqp_reaches_the_projection_onto_a_curved_peak_and_certifies_it():
     # a point off the optimum along the circle is not certified
     off = path_certificate(p, rho * np.array([np.cos(0.7), np.sin(0.7)]))
     assert not off["below_tolerance"]
+
+
+def test_the_sqp_subproblem_is_solved_exactly_against_closed_forms():
+    """``_qp_step`` on QPs solved by hand: the projection of a onto a half-space n.d <= beta (min |d - a|^2 / 2:
+    d = a - max(0, n.a - beta) n / |n|^2), also with the row repeated and the QP scaled by 1e6 and 1e10 (the
+    per-sample stage's damped H reaches such scales; SLSQP returned its start, zero, there); a diagonal H
+    with only the box binding
+    (d = clip(-g / h)); and incompatible rows (u <= -1 and -u <= -1), which give no step."""
+    from tuning.local import _qp_step
+
+    a, nrm, beta = np.array([0.3, 0.2, -0.5]), np.array([1.0, 2.0, -1.0]), 0.05
+    want = a - (nrm @ a - beta) * nrm / (nrm @ nrm)  # n.a = 1.2 > beta: the row binds
+    box = (-np.ones(3), np.ones(3))
+    np.testing.assert_allclose(_qp_step(-a, np.eye(3), nrm[None, :], np.array([beta]), *box), want, atol=1e-12)
+    for scale in (1.0, 1e6, 1e10):
+        d = _qp_step(-scale * a, scale * np.eye(3), np.vstack([nrm, nrm, nrm * (1 + 1e-12)]),
+                     np.array([beta, beta, beta * (1 + 1e-12)]), *box)
+        np.testing.assert_allclose(d, want, atol=1e-9)
+    h, g = np.array([2.0, 4.0, 1.0]), np.array([-3.0, 0.4, 0.1])
+    np.testing.assert_allclose(_qp_step(g, np.diag(h), np.zeros((0, 3)), np.zeros(0), -0.5 * np.ones(3),
+                                        0.5 * np.ones(3)), np.clip(-g / h, -0.5, 0.5), atol=1e-12)
+    np.testing.assert_array_equal(_qp_step(np.array([1.0]), np.eye(1), np.array([[1.0], [-1.0]]),
+                                           np.array([-1.0, -1.0]), -np.ones(1), np.ones(1)), np.zeros(1))
+
+
+class SteepSampleProblem(_PathShape):
+    """J = 100 + 50 |u - a|^2, a = (0.9, 0.9), one y_max sample c = s (u0 - 0.55), s = 40, solved as
+    c + BACKOFF <= 0: the optimum is u* = (0.55 - BACKOFF / s, 0.9), multiplier 100 (0.9 - u0*) / s. From
+    u0 = 0.3 the sample is 10 below its bound, far outside ``PEAK_WINDOW``: only the step's linearisation
+    shows that the QP must hold it (the ``tuned_b0`` loops' pressure samples that a short step takes from
+    0.4 below their bound to over it)."""
+
+    a, s = np.array([0.9, 0.9]), 40.0
+
+    def member_values(self, u, which=None, derivatives=True):
+        u = np.asarray(u, float)
+        return Values(np.array([100 + 50 * np.sum((u - self.a) ** 2)]), np.array([100 * (u - self.a)]),
+                      np.full((1, 6), -1.0), np.zeros((1, 6, 2)), np.zeros((1, 8)), np.zeros((1, 8)))
+
+    def path_values(self, u, member=0):
+        c = np.full((6, 1), -1.0)
+        c[0, 0] = self.s * (u[0] - 0.55)
+        dc = np.zeros((6, 1, 2))
+        dc[0, 0] = [self.s, 0.0]
+        return c, dc
+
+
+def test_path_sqp_holds_a_sample_that_only_the_steps_linearisation_shows():
+    """Converged at the optimum solved by hand, in a few iterations: without the screening each trial step
+    broke the sample and was rejected, and the damping crawled to it (37 iterations, and u1 2.3e-4 short of 0.9)."""
+    from tuning.local import path_certificate, path_sqp
+
+    p = SteepSampleProblem()
+    u_star = np.array([0.55 - BACKOFF / p.s, 0.9])
+    r = path_sqp(p, np.array([0.3, 0.3]), max_iter=60, tolerance=KKT_TOL / 4)
+    assert r.reason == "converged"
+    np.testing.assert_allclose(r.u, u_star, atol=1e-6)
+    assert r.iterations <= 10
+    (m,) = path_certificate(p, r.u)["multipliers"][:1]
+    assert m["constraint"] == "y_max" and m["multiplier"] == pytest.approx(100 * (0.9 - u_star[0]) / p.s, rel=1e-3)

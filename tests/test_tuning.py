@@ -525,6 +525,36 @@ def test_path_values_are_the_kernels_maxima_sample_by_sample_with_finite_differe
         np.testing.assert_allclose(dc[np.arange(6), k, j], fd, rtol=1e-4, atol=1e-7)
 
 
+@pytest.mark.parametrize("reason, polished", [("iteration limit", True), ("kkt residual above tolerance", False)])
+def test_the_ks_polish_runs_only_for_an_answer_whose_local_phase_ran_out_of_iterations(reason, polished, monkeypatch):
+    """``tuner._finish`` on stand-in answers: the best uncertified answer inside the margins gets the KS polish
+    (a second local phase with what its budget leaves, bar PATH_RESERVE) only if its local phase ended at the
+    iteration limit; one that SLSQP ended itself goes to the per-sample stage with its whole remaining budget."""
+    from tuning import tuner
+    from tuning.globalsearch import GlobalRun
+
+    sc = Scenario(horizon=0.01)
+    space = SearchSpace.build("pd", ("Kp", "Kd"), [2.0, 0.06])
+    task = tuner.TuneTask("tuned", space, loop_config(sc, "pd", "sampled", "rk", 8), (sc,), DesignMargins(), 2, 0,
+                          10, 600)
+    best, other = _answer(0, 95.4, False)[0], _answer(1, 111.6, False)[0]
+    best.certificate.reason, best.iterations = reason, 188
+    refined, polish_budget = [], []
+
+    def refine(problem, g, members, margins, max_iter, *a):
+        polish_budget.append(max_iter)
+        refined.append(g.run)
+        return _answer(g.run, 95.39, False)[0]
+
+    monkeypatch.setattr(tuner, "_refine", refine)
+    monkeypatch.setattr(tuner, "_path_polish", lambda task, answers, say: None)
+    monkeypatch.setattr(tuner, "_winner", lambda task, answers, executor: (None, []))
+    runs = [GlobalRun(r, 0, np.zeros(2), 0.0, 0, 0, "test") for r in (0, 1)]
+    tuner._finish(task, [(runs[0], best, 0.0), (runs[1], other, 0.0)], None, lambda msg: None)
+    assert refined == ([0] if polished else [])
+    assert polish_budget == ([600 - 188 - tuner.PATH_RESERVE] if polished else [])
+
+
 @pytest.mark.parametrize("case", ["taken", "outside", "higher", "certified", "no budget", "first infeasible"])
 def test_path_polish_replaces_the_best_uncertified_answer_only_when_its_exact_run_is_better(case, monkeypatch):
     """``tuner._path_polish`` with stand-ins for the SQP, its certificate and the exact run: the refined point

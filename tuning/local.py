@@ -512,6 +512,14 @@ class PathSQP:
     """``DesignProblem.member_values`` at the point (the SQP's last evaluation there)."""
 
 
+SCREEN_ROUNDS = 5
+"""QPs of one ``path_sqp`` iteration at most: after each, the samples outside the working rows that the step's
+linearisation takes over their bounds join them. Measured from the ``tuned_b0`` answer of the paper scenario
+(seed 0, RK4 x32): without it, 23 trial points of the first 40 iterations were rejected, 21 for a sample
+outside the rows, and for 14 of those the linearisation at the point had predicted it (11 P2_max, 2 y_max, 1 P2_min, 3e-3 ..
+0.42 below its bound there, over it after a step of 2e-5 .. 6e-3 of the unit box)."""
+
+
 def _peak_rows(c: np.ndarray) -> list[tuple[int, int]]:
     """(quantity, sample) of the local maxima of c within ``PEAK_WINDOW`` of 0, with their neighbours."""
     pad = np.pad(c, ((0, 0), (1, 1)), constant_values=-np.inf)
@@ -521,13 +529,34 @@ def _peak_rows(c: np.ndarray) -> list[tuple[int, int]]:
 
 
 def _qp_step(grad, H, A, b, lo, hi):
-    """argmin grad.d + d.H.d/2 s.t. A d <= b, lo <= d <= hi (a small dense QP, solved by SLSQP)."""
+    """argmin grad.d + d.H.d/2 s.t. A d <= b, lo <= d <= hi, H positive definite; zeros if infeasible.
+
+    Exact in finitely many steps: with H = R R^T and w = R^T d + R^-1 grad the QP is the least-distance
+    problem min |w| s.t. E w <= f (E = G R^-T, f = h + G H^-1 grad, G d <= h the constraints and the box),
+    whose solution is w = -r[:n] / r[n] from the residual r = M z - e of one non-negative least squares
+    problem, M = [-E^T; -f^T], e = (0, .., 0, 1) (Lawson and Hanson, Solving Least Squares Problems, ch. 23;
+    ``scipy.optimize.nnls``); r[n] = 0 means the constraints are incompatible. This is the subproblem SLSQP
+    solves inside its own line search. Calling SLSQP on the QP instead failed ('Positive directional
+    derivative for linesearch', its start, zero, returned as the step) 40 times in the first 40 iterations
+    of the per-sample stage from the ``tuned_b0`` answer of the paper scenario (seed 0) with the samples
+    that the linearisation predicts violated added (``path_sqp``), which then stalled on zero steps at
+    94.497 mm (KKT 6.0e-3); and it returns zero for a QP whose H is 1e6 I (the damping reaches 1e12)."""
     n = len(lo)
-    res = so.minimize(lambda d: grad @ d + 0.5 * d @ H @ d, np.zeros(n), jac=lambda d: grad + H @ d,
-                      method="SLSQP", bounds=list(zip(lo, hi)),
-                      constraints=[{"type": "ineq", "fun": lambda d: b - A @ d, "jac": lambda d: -A}],
-                      options={"ftol": 1e-16, "maxiter": 200})
-    return np.clip(np.asarray(res.x, float), lo, hi)
+    scale = float(np.trace(H)) / n  # the same d for (grad, H) / scale; the damped H reaches 1e12
+    G = np.vstack([A.reshape(-1, n), np.eye(n), -np.eye(n)])
+    h = np.concatenate([np.asarray(b, float).ravel(), hi, -lo])
+    R = np.linalg.cholesky(0.5 * (H + H.T) / scale)
+    r_grad = np.linalg.solve(R, np.asarray(grad, float) / scale)
+    E = np.linalg.solve(R, G.T).T
+    f = h + E @ r_grad
+    M = np.vstack([-E.T, -f[None, :]])
+    e = np.zeros(n + 1)
+    e[-1] = 1.0
+    z, _ = so.nnls(M, e, maxiter=50 * (n + len(h)))
+    r = M @ z - e
+    if abs(r[-1]) < 1e-12:
+        return np.zeros(n)
+    return np.clip(np.linalg.solve(R.T, -r[:n] / r[-1] - r_grad), lo, hi)
 
 
 def _bfgs_update(H, s, y):
@@ -548,7 +577,9 @@ def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_S
 
     Sequential QP: at u the peaks of the path quantities near their bounds (``_peak_rows``; with a
     current limit also its aggregate row) are linearised and the step d solves
-    min grad J.d + d.(H + mu I).d/2 subject to them, inside the unit box. H is a damped BFGS model of the
+    min grad J.d + d.(H + mu I).d/2 subject to them, inside the unit box (exactly: ``_qp_step``); the samples
+    that this d's linearisation takes over their bounds join them and the QP is solved again
+    (``SCREEN_ROUNDS``). H is a damped BFGS model of the
     Lagrangian's Hessian, its multipliers those of ``path_certificate``'s LP at each new point; mu grows
     fourfold on a rejected step and falls fourfold on a taken one. If u + d leaves a linearised constraint
     (their curvature along the step), a second-order correction, the least-norm d2 that puts the same
@@ -562,7 +593,15 @@ def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_S
     Measured on the paper scenario's ADRC ``tuned`` answer (102.7233 mm, per-sample KKT 1.2e-3) on RK4 x16:
     46 iterations to 102.5776 mm, KKT 1.3e-5 (36 s); from starts 1e-9 .. 1e-6 away 46 .. 63 iterations, all
     to 102.5772 .. 102.5776 mm. With H = sigma I instead of BFGS the same start took 32 iterations but one
-    1e-7 away crawled (102.6055 mm, KKT 8e-4 after 60)."""
+    1e-7 away crawled (102.6055 mm, KKT 8e-4 after 60). Those figures are from before the exact QP and the
+    screening. With them, from the ``tuned_b0`` KS answers of the paper scenario (seed 0, RK4 x32, 2026-12-22):
+    run 3's polished answer (95.3956 mm) converges in 94 iterations to 94.3768 mm (KKT 1.1e-5; before: 206
+    iterations to 94.466 mm, KKT 3.3e-3, and from there 263 more to 93.970 mm), one 1e-6 away stalls at
+    94.0025 mm with KKT 4.2e-5 (certified: below ``KKT_TOL``; before: stalled at 94.527 mm, 2.9e-3), the
+    default run's start from ``tuned`` (94.4454 mm) converges in 210 to 93.9516 mm (KKT 7.6e-6). Run 2's
+    answer (95.64 mm) stalls at 95.619 mm either way (KKT 2.6e-3; before 1.0e-4): a step of 1e-5 of the unit
+    box takes P2_max at one sample from 0.075 below its bound to 0.064 over it, a jump of the loop that no
+    linearisation sees."""
     u = np.clip(np.asarray(u0, float), 0.0, 1.0)
     n = len(u)
     rows6 = _current_rows(problem)
@@ -590,9 +629,14 @@ def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_S
         if log is not None and it % 10 == 0:
             log(it, float(v.J[0]), kkt)
         sel = _peak_rows(c)
-        A, b = linear(v, c, dc, sel)
         lo, hi = -u, 1.0 - u
-        d = _qp_step(v.dJ[0], H + mu * np.eye(n), A, 1e-7 - b, lo, hi)
+        for _ in range(SCREEN_ROUNDS):  # add the samples the step's linearisation takes over their bounds
+            A, b = linear(v, c, dc, sel)
+            d = _qp_step(v.dJ[0], H + mu * np.eye(n), A, 1e-7 - b, lo, hi)
+            over = set(zip(*map(list, np.nonzero(c + BACKOFF + dc @ d > 1e-7)))) - set(sel)
+            if not over:
+                break
+            sel = sorted(set(sel) | over)
         x = u + d
         vx, cx, dcx = evaluate(x)
         if vx.finite and _path_worst(problem, vx, cx) > 2e-7:  # second-order correction onto the same linearisation

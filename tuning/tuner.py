@@ -77,6 +77,11 @@ NEW_PER_ROUND = 3
 """Members added to the active set per exchange round (the worst ones first)."""
 PATH_RESERVE = 100
 """Iterations of an answer's ``--max-iter`` that the KS polish leaves to the per-sample stage (``_path_polish``).
+The polish (SLSQP on the KS aggregates again, from the best answer inside the margins) runs only for an answer
+whose local phase ran out of iterations: one that SLSQP ended itself (its trust box below 1e-7) it does not
+move. Measured on the paper scenario, seed 0: ``tuned_b0``'s run 3 ended its local phase so after 188
+iterations (95.3988 mm, KS residual 0.118), and the polish spent 206 more for 95.3956 mm (0.117), which left
+the per-sample stage 206 of the 600, and it stopped at its limit uncertified.
 Measured on the paper scenario's ADRC ``tuned`` (seed 0): run 3's answer ends the local phase after 400 of
 its 600; with the polish taking all 200 left (KS residual 4.3e-3 -> 7.7e-4, the MAE unchanged at 102.5869 mm)
 the per-sample stage on RK4 x32 had 15 and stopped at KKT 3.4e-4, not certified."""
@@ -489,7 +494,8 @@ def _finish(task: TuneTask, outs, executor, say) -> TuneResult:
     problem = task.problem(executor=executor if robust else None)
     if not robust and answers and not any(a.inside and a.certificate.converged for a in answers):
         inside = sorted((a for a in answers if a.inside), key=lambda a: a.score)
-        left = max_iter - inside[0].iterations - PATH_RESERVE if inside else 0
+        stopped = bool(inside) and inside[0].certificate.reason == "iteration limit"
+        left = max_iter - inside[0].iterations - PATH_RESERVE if stopped else 0
         if left > 0:  # polish the best answer with what is left of its iteration budget, bar PATH_RESERVE
             a0 = inside[0]
             g = GlobalRun(a0.run, -1, space.unit(a0.gains), a0.score, 0, 0, "polish")
