@@ -375,3 +375,35 @@ def test_path_sqp_holds_a_sample_that_only_the_steps_linearisation_shows():
     assert r.iterations <= 10
     (m,) = path_certificate(p, r.u)["multipliers"][:1]
     assert m["constraint"] == "y_max" and m["multiplier"] == pytest.approx(100 * (0.9 - u_star[0]) / p.s, rel=1e-3)
+
+
+class RestoreProblem(_PathShape):
+    """J = u0 + EPS (u1 - 0.55)^2 with one y_max sample c = 0.5 - u0 (solved as c + BACKOFF <= 0, written with the
+    back-off as in ``TwoSampleProblem``). From u0 = 0.5 - 5e-7 the sample is 4e-7 over the QP's target of 1e-7
+    (within FEAS_TOL, so feasible) while u1 = 0.45 leaves a residual above KKT_TOL / 4 (the gradient 2 EPS 0.1 =
+    2e-4 in u1, against the upper bound's multiplier with its slack 0.55: 2e-4 0.55 / 1.55 = 7.1e-5, J < 1): every
+    QP step pays 4e-7 of J to restore the sample for far less from u1 (the damped H starts at 1e4)."""
+
+    EPS = 1e-3
+
+    def member_values(self, u, which=None, derivatives=True):
+        u = np.asarray(u, float)
+        return Values(np.array([u[0] + self.EPS * (u[1] - 0.55) ** 2]), np.array([[1.0, 2 * self.EPS * (u[1] - 0.55)]]),
+                      np.full((1, 6), -1.0), np.zeros((1, 6, 2)), np.zeros((1, 8)), np.zeros((1, 8)))
+
+    def path_values(self, u, member=0):
+        c = np.full((6, 1), -1.0)
+        c[0, 0] = 0.5 - u[0] - BACKOFF
+        dc = np.zeros((6, 1, 2))
+        dc[0, 0] = [-1.0, 0.0]
+        return c, dc
+
+
+def test_path_sqp_takes_a_step_that_restores_a_sample_over_its_target_though_j_rises():
+    """Converged at the optimum of the QP's target (u0 = 0.5 - 1e-7, u1 = 0.55); rejecting every step that
+    raises J, the stage stalled at its start (the damping passed 1e12 on zero steps)."""
+    from tuning.local import path_sqp
+
+    r = path_sqp(RestoreProblem(), np.array([0.5 - 5e-7, 0.45]), max_iter=200, tolerance=KKT_TOL / 4)
+    assert r.reason == "converged"
+    assert r.u[0] == pytest.approx(0.5 - 1e-7, abs=2e-8) and r.u[1] == pytest.approx(0.55, abs=5e-3)

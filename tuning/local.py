@@ -586,7 +586,8 @@ def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_S
     linearisation back at the values of u + d, follows: without it a step along the curved stroke and
     pressure peaks is rejected at any length (SLSQP on the same per-sample rows stops with 'Positive
     directional derivative for linesearch' in any trust box). A trial point is taken if it is finite,
-    every sample of every quantity meets c_k + BACKOFF <= FEAS_TOL and J falls. Ends ``converged`` when
+    every sample of every quantity meets c_k + BACKOFF <= FEAS_TOL and J falls (or it restores a sample that
+    was over the QP's target: ``_restores``). Ends ``converged`` when
     the per-sample KKT residual falls below ``tolerance``, ``stalled`` when the damping passes 1e12, else
     ``iteration limit``. ``log(iteration, J, residual)`` is called every 10 iterations (progress).
 
@@ -644,7 +645,8 @@ def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_S
             d2 = _qp_step(np.zeros(n), np.eye(n), A, 1e-7 - bx, lo - d, hi - d)
             x = np.clip(x + d2, 0.0, 1.0)
             vx, cx, dcx = evaluate(x)
-        if vx.finite and np.all(np.isfinite(cx)) and _path_worst(problem, vx, cx) <= FEAS_TOL and vx.J[0] < v.J[0]:
+        if vx.finite and np.all(np.isfinite(cx)) and _path_worst(problem, vx, cx) <= FEAS_TOL and \
+                (vx.J[0] < v.J[0] or _restores(problem, v, c, vx, cx, float(v.dJ[0] @ (x - u)))):
             kkt, lam = _path_multipliers(problem, x, vx, cx, dcx)
 
             def grad_l(vv, dd):
@@ -656,6 +658,19 @@ def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_S
         else:
             mu = max(4 * mu, 1e-2 * float(np.trace(H)) / n)
     return PathSQP(u, float(v.J[0]), it, kkt, "converged" if kkt <= tolerance else "iteration limit", values=v)
+
+
+def _restores(problem: DesignProblem, v: Values, c, vx: Values, cx, slope: float) -> bool:
+    """A ``path_sqp`` trial point whose J rose, taken as a restoration step: the point had a sample over the
+    QP's target (c_k + BACKOFF above 1e-7, though within FEAS_TOL), the trial halves that excess at least, and J
+    rose by no more than twice the step's first-order cost (grad J.d, ``slope``). Without it every QP step from
+    such a point pays J to restore the sample and is rejected until the damping stalls the stage: measured on
+    the paper scenario (seed 0, RK4 x32) ``tuned_b0``'s stage stalled so at 93.9920 mm, KKT 7.6e-4 (18 rejected
+    steps, each 3.7e-5 .. 4.2e-5 mm up); restarted there with this rule, it converged in 70 iterations to
+    93.9659 mm, KKT 4.1e-6."""
+    excess = _path_worst(problem, v, c) - 1e-7
+    return bool(excess > 0 and _path_worst(problem, vx, cx) - 1e-7 <= excess / 2
+                and vx.J[0] - v.J[0] <= 2 * max(slope, 0.0) + 1e-12 * abs(float(v.J[0])))
 
 
 def _path_multipliers(problem: DesignProblem, u, v: Values, c, dc) -> tuple[float, dict]:
