@@ -322,7 +322,7 @@ def test_the_sqp_subproblem_is_solved_exactly_against_closed_forms():
     d = a - max(0, n.a - beta) n / |n|^2), also with the row repeated and the QP scaled by 1e6 and 1e10 (the
     per-sample stage's damped H reaches such scales; SLSQP returned its start, zero, there); a diagonal H
     with only the box binding
-    (d = clip(-g / h)); and incompatible rows (u <= -1 and -u <= -1), which give no step."""
+    (d = clip(-g / h)), also with an eigenvalue of -1e-18; and incompatible rows (u <= -1 and -u <= -1), which give no step."""
     from tuning.local import _qp_step
 
     a, nrm, beta = np.array([0.3, 0.2, -0.5]), np.array([1.0, 2.0, -1.0]), 0.05
@@ -336,6 +336,10 @@ def test_the_sqp_subproblem_is_solved_exactly_against_closed_forms():
     h, g = np.array([2.0, 4.0, 1.0]), np.array([-3.0, 0.4, 0.1])
     np.testing.assert_allclose(_qp_step(g, np.diag(h), np.zeros((0, 3)), np.zeros(0), -0.5 * np.ones(3),
                                         0.5 * np.ones(3)), np.clip(-g / h, -0.5, 0.5), atol=1e-12)
+    # an H that rounding left with an eigenvalue of -1e-18 (Cholesky fails): the QP is linear along it, the box
+    # takes the step to its bound there, as the exact answer of the (then non-convex) QP does
+    np.testing.assert_allclose(_qp_step(np.array([-0.3, 0.2, 0.1]), np.diag([1.0, 1.0, -1e-18]), np.zeros((0, 3)),
+                                        np.zeros(0), -0.5 * np.ones(3), 0.5 * np.ones(3)), [0.3, -0.2, -0.5], atol=1e-12)
     np.testing.assert_array_equal(_qp_step(np.array([1.0]), np.eye(1), np.array([[1.0], [-1.0]]),
                                            np.array([-1.0, -1.0]), -np.ones(1), np.ones(1)), np.zeros(1))
 

@@ -545,7 +545,7 @@ def _qp_step(grad, H, A, b, lo, hi):
     scale = float(np.trace(H)) / n  # the same d for (grad, H) / scale; the damped H reaches 1e12
     G = np.vstack([A.reshape(-1, n), np.eye(n), -np.eye(n)])
     h = np.concatenate([np.asarray(b, float).ravel(), hi, -lo])
-    R = np.linalg.cholesky(0.5 * (H + H.T) / scale)
+    R = _factor(0.5 * (H + H.T) / scale)
     r_grad = np.linalg.solve(R, np.asarray(grad, float) / scale)
     E = np.linalg.solve(R, G.T).T
     f = h + E @ r_grad
@@ -557,6 +557,21 @@ def _qp_step(grad, H, A, b, lo, hi):
     if abs(r[-1]) < 1e-12:
         return np.zeros(n)
     return np.clip(np.linalg.solve(R.T, -r[:n] / r[-1] - r_grad), lo, hi)
+
+
+def _factor(H) -> np.ndarray:
+    """R with R R^T = H: Cholesky's; for an H that rounding left not positive definite (the damped BFGS
+    update of an ill-conditioned matrix: met once, in the paper scenario's seed-2 ``tuned_b0`` stage, where
+    Cholesky raised and ended the run), Q sqrt(max(w, 1e-6 max w)) from H's eigenvalues w: a shift of the weak
+    directions like the damping's. The least-distance form loses accuracy along directions of H much weaker
+    than its largest (min d.diag(1, 1, 1e-9).d/2 + 0.1 d2 over the box [-0.5, 0.5] gives d2 = -0.40, not -0.5;
+    at 1e-12 the sign is wrong): such a step is rejected like any poor one, and the damping mu that follows
+    (H + mu I) restores the conditioning."""
+    try:
+        return np.linalg.cholesky(H)
+    except np.linalg.LinAlgError:
+        w, Q = np.linalg.eigh(H)
+        return Q * np.sqrt(np.maximum(w, 1e-6 * max(float(np.max(np.abs(w))), 1e-300)))
 
 
 def _bfgs_update(H, s, y):
