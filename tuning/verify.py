@@ -292,7 +292,7 @@ def tuning_lines(rows: list[dict]) -> list[str]:
          "", "| controller | gain set | MAE [mm] | certificate | agreement | RK4 vs CVODES: pressure, y |",
          "|---|---|---|---|---|---|"]
     for r in rows:
-        mae = _fmt(r["mae_mm"]) + ("" if r["worst_mae_mm"] is None else f" (worst {_fmt(r['worst_mae_mm'])})")
+        mae = _fmt(r["mae_mm"], "#.4g") + ("" if r["worst_mae_mm"] is None else f" (worst {_fmt(r['worst_mae_mm'], '#.4g')})")
         if r["converged"]:
             cert = f"converged{per_sample(r)}, KKT {r['optimality']:.1e} <= {r['tolerance']:.0e}"
         else:
