@@ -487,7 +487,8 @@ to 102.5773 mm (KKT 1.7e-5), on x32 16 (KKT 3.0e-6), the same point. Before, the
 point was certified and re-run on the tuner's 8, which is why ``tuned_b0`` could not be certified."""
 PATH_SQP_ITER = 250
 """Iterations of ``path_sqp`` at most (and never more than the answer's ``--max-iter`` leaves). ``tuned_b0``
-needs 120 .. 194 on RK4 x32 from run 3's KS answer (from the answers of two default runs), ADRC ``tuned``
+needs 120 .. 194 on RK4 x32 from run 3's KS answer (from the answers of two default runs; since the exact QP,
+the screening and the restoration steps: 182, 154 and 166 on seeds 0-2, seed 3 not done in 250), ADRC ``tuned``
 13 .. 63 from the starts measured; at about 0.3 s an iteration on x32 the cap bounds what an answer that
 does not settle costs to about 75 s."""
 PEAK_WINDOW = 2e-3
@@ -610,14 +611,16 @@ def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_S
     46 iterations to 102.5776 mm, KKT 1.3e-5 (36 s); from starts 1e-9 .. 1e-6 away 46 .. 63 iterations, all
     to 102.5772 .. 102.5776 mm. With H = sigma I instead of BFGS the same start took 32 iterations but one
     1e-7 away crawled (102.6055 mm, KKT 8e-4 after 60). Those figures are from before the exact QP and the
-    screening. With them, from the ``tuned_b0`` KS answers of the paper scenario (seed 0, RK4 x32, 2026-12-22):
+    screening. With them (before the QP's trace scaling and ``_restores``), from the ``tuned_b0`` KS answers of
+    the paper scenario (seed 0, RK4 x32, 2026-12-22):
     run 3's polished answer (95.3956 mm) converges in 94 iterations to 94.3768 mm (KKT 1.1e-5; before: 206
     iterations to 94.466 mm, KKT 3.3e-3, and from there 263 more to 93.970 mm), one 1e-6 away stalls at
     94.0025 mm with KKT 4.2e-5 (certified: below ``KKT_TOL``; before: stalled at 94.527 mm, 2.9e-3), the
     default run's start from ``tuned`` (94.4454 mm) converges in 210 to 93.9516 mm (KKT 7.6e-6). Run 2's
     answer (95.64 mm) stalls at 95.619 mm either way (KKT 2.6e-3; before 1.0e-4): a step of 1e-5 of the unit
     box takes P2_max at one sample from 0.075 below its bound to 0.064 over it, a jump of the loop that no
-    linearisation sees."""
+    linearisation sees. With all of it, the default run's stage (seed 0) goes from run 3's unpolished answer
+    (95.3988 mm) to 93.9952 mm, KKT 1.9e-5, in 182 iterations."""
     u = np.clip(np.asarray(u0, float), 0.0, 1.0)
     n = len(u)
     rows6 = _current_rows(problem)
