@@ -136,7 +136,7 @@ def test_the_report_says_which_winner_came_from_the_tuned_start_and_not_from_a_r
     rows = [dict(base, label="tuned_b0", agreement={"runs": 3, "within_0.5%": 1}, found_by="run 2"),
             dict(base, label="robust", agreement={"runs": 2, "within_0.5%": 0}, found_by="the tuned start")]
     text = "\n".join(tuning_lines(rows))
-    assert "| adrc | robust | 100 | converged, KKT 1.0e-06 <= 1e-04 | 0/2; found by the tuned start | n/a |" in text
-    assert "| adrc | tuned_b0 | 100 | converged, KKT 1.0e-06 <= 1e-04 | 1/3 | n/a |" in text
+    assert "| adrc | robust | 100.0 | converged, KKT 1.0e-06 <= 1e-04 | 0/2; found by the tuned start | n/a |" in text
+    assert "| adrc | tuned_b0 | 100.0 | converged, KKT 1.0e-06 <= 1e-04 | 1/3 | n/a |" in text
     assert "Reached by one independent run only: adrc tuned_b0." in text
     assert "not by an independent run: adrc robust (" in text
