@@ -639,6 +639,7 @@ def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_S
     if not np.isfinite(kkt) or not worst <= FEAS_TOL:
         return PathSQP(u, float(v.J[0]), 0, kkt, "infeasible start", worst, v)
     H, mu, it = 1e4 * np.eye(n), 0.0, 0
+    rejected = False  # the last trial point was rejected: only then may a restoration step raise J
     while it < max_iter:
         if kkt <= tolerance:
             return PathSQP(u, float(v.J[0]), it, kkt, "converged", values=v)
@@ -664,7 +665,8 @@ def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_S
             x = np.clip(x + d2, 0.0, 1.0)
             vx, cx, dcx = evaluate(x)
         if vx.finite and np.all(np.isfinite(cx)) and _path_worst(problem, vx, cx) <= FEAS_TOL and \
-                (vx.J[0] < v.J[0] or _restores(problem, v, c, vx, cx, float(v.dJ[0] @ (x - u)))):
+                (vx.J[0] < v.J[0] or (rejected and _restores(problem, v, c, vx, cx, float(v.dJ[0] @ (x - u))))):
+            rejected = False
             kkt, lam = _path_multipliers(problem, x, vx, cx, dcx)
 
             def grad_l(vv, dd):
@@ -674,6 +676,7 @@ def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_S
             u, v, c, dc = x, vx, cx, dcx
             mu = mu / 4 if mu > 1e-6 else 0.0
         else:
+            rejected = True
             mu = max(4 * mu, 1e-2 * float(np.trace(H)) / n)
     return PathSQP(u, float(v.J[0]), it, kkt, "converged" if kkt <= tolerance else "iteration limit", values=v)
 
