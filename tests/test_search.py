@@ -411,3 +411,19 @@ def test_path_sqp_takes_a_step_that_restores_a_sample_over_its_target_though_j_r
     r = path_sqp(RestoreProblem(), np.array([0.5 - 5e-7, 0.45]), max_iter=200, tolerance=KKT_TOL / 4)
     assert r.reason == "converged"
     assert r.u[0] == pytest.approx(0.5 - 1e-7, abs=2e-8) and r.u[1] == pytest.approx(0.55, abs=5e-3)
+
+
+def test_path_sqp_takes_a_restoration_step_only_after_a_rejected_trial():
+    """On ``RestoreProblem`` the first QP step restores the sample and raises J (by about 4e-7 - its small gain
+    in u1): the stage rejects it once (the damping grows), and takes the restoration on the second iteration.
+    Taken at the first chance, such steps alternated with descent steps that put a sample back over the
+    target: seed 3's ``tuned_b0`` stage of the paper scenario crawled so (27 restorations, 250 iterations,
+    KKT 1.6e-2)."""
+    from tuning.local import path_sqp
+
+    u0 = np.array([0.5 - 5e-7, 0.45])
+    one = path_sqp(RestoreProblem(), u0, max_iter=1, tolerance=KKT_TOL / 4)
+    assert one.reason == "iteration limit" and np.array_equal(one.u, u0)
+    two = path_sqp(RestoreProblem(), u0, max_iter=2, tolerance=KKT_TOL / 4)
+    assert two.u[0] >= 0.5 - 1e-7 - 1e-12  # the sample is back at the QP's target
+    assert two.J > RestoreProblem().member_values(u0).J[0]

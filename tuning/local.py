@@ -488,7 +488,7 @@ point was certified and re-run on the tuner's 8, which is why ``tuned_b0`` could
 PATH_SQP_ITER = 250
 """Iterations of ``path_sqp`` at most (and never more than the answer's ``--max-iter`` leaves). ``tuned_b0``
 needs 120 .. 194 on RK4 x32 from run 3's KS answer (from the answers of two default runs; since the exact QP,
-the screening and the restoration steps: 182, 154 and 166 on seeds 0-2, seed 3 not done in 250), ADRC ``tuned``
+the screening and the restoration steps after a rejected trial: 174, 202, 166 and 167 on seeds 0-3), ADRC ``tuned``
 13 .. 63 from the starts measured; at about 0.3 s an iteration on x32 the cap bounds what an answer that
 does not settle costs to about 75 s."""
 PEAK_WINDOW = 2e-3
@@ -602,8 +602,8 @@ def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_S
     linearisation back at the values of u + d, follows: without it a step along the curved stroke and
     pressure peaks is rejected at any length (SLSQP on the same per-sample rows stops with 'Positive
     directional derivative for linesearch' in any trust box). A trial point is taken if it is finite,
-    every sample of every quantity meets c_k + BACKOFF <= FEAS_TOL and J falls (or it restores a sample that
-    was over the QP's target: ``_restores``). Ends ``converged`` when
+    every sample of every quantity meets c_k + BACKOFF <= FEAS_TOL and J falls (or, right after a rejected
+    trial, it restores a sample that was over the QP's target: ``_restores``). Ends ``converged`` when
     the per-sample KKT residual falls below ``tolerance``, ``stalled`` when the damping passes 1e12, else
     ``iteration limit``. ``log(iteration, J, residual)`` is called every 10 iterations (progress).
 
@@ -619,8 +619,13 @@ def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_S
     default run's start from ``tuned`` (94.4454 mm) converges in 210 to 93.9516 mm (KKT 7.6e-6). Run 2's
     answer (95.64 mm) stalls at 95.619 mm either way (KKT 2.6e-3; before 1.0e-4): a step of 1e-5 of the unit
     box takes P2_max at one sample from 0.075 below its bound to 0.064 over it, a jump of the loop that no
-    linearisation sees. With all of it, the default run's stage (seed 0) goes from run 3's unpolished answer
-    (95.3988 mm) to 93.9952 mm, KKT 1.9e-5, in 182 iterations."""
+    linearisation sees. With all of it, the default run's stage (seed 0) went from run 3's unpolished answer
+    (95.3988 mm) to 93.9952 mm, KKT 1.9e-5, in 182 iterations, 7 of them restorations; seed 3's stalled (250
+    iterations, 94.0691 mm, KKT 1.6e-2, 27 restorations), each taken at the first chance and followed by a
+    descent step that put a sample over the target again. Taken only right after a rejected trial (the
+    damping has grown), seed 0's stage goes to 93.9657 mm, KKT 1.2e-5, in 174 iterations (4 restorations),
+    seed 3's to 93.9487 mm, KKT 8.1e-6, in 167 (4); with no restorations at all seed 3's stopped ``stalled`` at
+    93.9487 mm (KKT 3.3e-5) in 150, but seed 0's stalled at 93.9920 mm, KKT 7.6e-4."""
     u = np.clip(np.asarray(u0, float), 0.0, 1.0)
     n = len(u)
     rows6 = _current_rows(problem)
@@ -684,7 +689,8 @@ def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_S
 def _restores(problem: DesignProblem, v: Values, c, vx: Values, cx, slope: float) -> bool:
     """A ``path_sqp`` trial point whose J rose, taken as a restoration step: the point had a sample over the
     QP's target (c_k + BACKOFF above 1e-7, though within FEAS_TOL), the trial halves that excess at least, and J
-    rose by no more than twice the step's first-order cost (grad J.d, ``slope``). Without it every QP step from
+    rose by no more than twice the step's first-order cost (grad J.d, ``slope``); ``path_sqp`` asks only right
+    after a rejected trial. Without it every QP step from
     such a point pays J to restore the sample and is rejected until the damping stalls the stage: measured on
     the paper scenario (seed 0, RK4 x32) ``tuned_b0``'s stage stalled so at 93.9920 mm, KKT 7.6e-4 (18 rejected
     steps, each 3.7e-5 .. 4.2e-5 mm up); restarted there with this rule, it converged in 70 iterations to
