@@ -658,7 +658,7 @@ def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_S
         for _ in range(SCREEN_ROUNDS):  # add the samples the step's linearisation takes over their bounds
             A, b = linear(v, c, dc, sel)
             d = _qp_step(v.dJ[0], H + mu * np.eye(n), A, 1e-7 - b, lo, hi)
-            over = set(zip(*map(list, np.nonzero(c + BACKOFF + dc @ d > 1e-7)))) - set(sel)
+            over = {(int(r), int(k)) for r, k in np.argwhere(c + BACKOFF + dc @ d > 1e-7)} - set(sel)
             if not over:
                 break
             sel = sorted(set(sel) | over)
@@ -669,8 +669,10 @@ def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_S
             d2 = _qp_step(np.zeros(n), np.eye(n), A, 1e-7 - bx, lo - d, hi - d)
             x = np.clip(x + d2, 0.0, 1.0)
             vx, cx, dcx = evaluate(x)
-        if vx.finite and np.all(np.isfinite(cx)) and _path_worst(problem, vx, cx) <= FEAS_TOL and \
-                (vx.J[0] < v.J[0] or (rejected and _restores(problem, v, c, vx, cx, float(v.dJ[0] @ (x - u))))):
+        worst_x = _path_worst(problem, vx, cx) if vx.finite else np.inf
+        if vx.finite and np.all(np.isfinite(cx)) and worst_x <= FEAS_TOL and \
+                (vx.J[0] < v.J[0] or (rejected and _restores(worst, worst_x, float(vx.J[0] - v.J[0]),
+                                                             float(v.dJ[0] @ (x - u)), float(v.J[0])))):
             rejected = False
             kkt, lam = _path_multipliers(problem, x, vx, cx, dcx)
 
@@ -678,7 +680,7 @@ def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_S
                 return vv.dJ[0] + sum(m * dd[r, k] for (r, k), m in lam.items())
 
             H = _bfgs_update(H, x - u, grad_l(vx, dcx) - grad_l(v, dc))
-            u, v, c, dc = x, vx, cx, dcx
+            u, v, c, dc, worst = x, vx, cx, dcx, worst_x
             mu = mu / 4 if mu > 1e-6 else 0.0
         else:
             rejected = True
@@ -686,18 +688,18 @@ def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_S
     return PathSQP(u, float(v.J[0]), it, kkt, "converged" if kkt <= tolerance else "iteration limit", values=v)
 
 
-def _restores(problem: DesignProblem, v: Values, c, vx: Values, cx, slope: float) -> bool:
-    """A ``path_sqp`` trial point whose J rose, taken as a restoration step: the point had a sample over the
-    QP's target (c_k + BACKOFF above 1e-7, though within FEAS_TOL), the trial halves that excess at least, and J
-    rose by no more than twice the step's first-order cost (grad J.d, ``slope``); ``path_sqp`` asks only right
+def _restores(worst: float, worst_x: float, rise: float, slope: float, J: float) -> bool:
+    """A ``path_sqp`` trial point whose J rose by ``rise``, taken as a restoration step: the point (its largest
+    c_k + BACKOFF ``worst``, ``_path_worst``) had a sample over the QP's target (above 1e-7, though within
+    FEAS_TOL), the trial (``worst_x``) halves that excess at least, and J rose by no more than twice the step's
+    first-order cost (grad J.d, ``slope``; plus 1e-12 of ``J``, the point's J); ``path_sqp`` asks only right
     after a rejected trial. Without it every QP step from
     such a point pays J to restore the sample and is rejected until the damping stalls the stage: measured on
     the paper scenario (seed 0, RK4 x32) ``tuned_b0``'s stage stalled so at 93.9920 mm, KKT 7.6e-4 (18 rejected
     steps, each 3.7e-5 .. 4.2e-5 mm up); restarted there with this rule, it converged in 70 iterations to
     93.9659 mm, KKT 4.1e-6."""
-    excess = _path_worst(problem, v, c) - 1e-7
-    return bool(excess > 0 and _path_worst(problem, vx, cx) - 1e-7 <= excess / 2
-                and vx.J[0] - v.J[0] <= 2 * max(slope, 0.0) + 1e-12 * abs(float(v.J[0])))
+    excess = worst - 1e-7
+    return bool(excess > 0 and worst_x - 1e-7 <= excess / 2 and rise <= 2 * max(slope, 0.0) + 1e-12 * abs(J))
 
 
 def _path_multipliers(problem: DesignProblem, u, v: Values, c, dc) -> tuple[float, dict]:
