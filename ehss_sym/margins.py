@@ -14,7 +14,7 @@ stroke margin, the set that ships with the ``practical`` uncertainty set of ``tu
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from .errors import InputError
 from .parameters import PlantParameters
@@ -63,17 +63,33 @@ class DesignMargins:
                              f"{1e3 * params.stroke:.4f} mm")
         return s
 
-    def excess(self, params: PlantParameters, extremes, i_absmax: float | None = None) -> float:
-        """Worst normalised excess over the margins (<= 0: inside) of a run with ``extremes`` =
-        (y_max, y_min, P1_max, P1_min, P2_max, P2_min) [m, Pa] and max |i| [A] (checked only with a
-        current limit and a value); stroke terms over V0/A1, pressure terms over Ps - Pr."""
+    def excesses(self, params: PlantParameters, extremes, i_absmax: float | None = None) -> dict[str, float]:
+        """Worst normalised excess over each kind of margin (<= 0: inside) of a run with ``extremes`` =
+        (y_max, y_min, P1_max, P1_min, P2_max, P2_min) [m, Pa] and max |i| [A]: ``stroke`` over V0/A1,
+        ``pressure`` over Ps - Pr, and ``current`` over the limit (only with a current limit and a value)."""
         y_max, y_min, p1_max, p1_min, p2_max, p2_min = (float(x) for x in extremes)
         s_lim, (lo, hi), span = self.stroke_limit(params), self.pressure_bounds(params), params.Ps - params.Pr
-        v = [(y_max - s_lim) / params.stroke, (-y_min - s_lim) / params.stroke, (p1_max - hi) / span,
-             (lo - p1_min) / span, (p2_max - hi) / span, (lo - p2_min) / span]
+        out = {"stroke": max(y_max - s_lim, -y_min - s_lim) / params.stroke,
+               "pressure": max(p1_max - hi, lo - p1_min, p2_max - hi, lo - p2_min) / span}
         if self.current_limit is not None and i_absmax is not None:
-            v.append((float(i_absmax) - self.current_limit) / self.current_limit)
-        return max(v)
+            out["current"] = (float(i_absmax) - self.current_limit) / self.current_limit
+        return out
+
+    def excess(self, params: PlantParameters, extremes, i_absmax: float | None = None) -> float:
+        """The worst of ``excesses`` (<= 0: inside every margin)."""
+        return max(self.excesses(params, extremes, i_absmax).values())
+
+    def tightened(self, kind: str, fraction: float, params: PlantParameters) -> "DesignMargins":
+        """These margins with the ``kind`` one (``stroke``, ``pressure`` or ``current``) tightened by ``fraction``
+        of its normalising range (V0/A1, Ps - Pr, the current limit): the back-off of a winner that leaves it
+        over a longer horizon (``tuning.tuner.back_off_long``)."""
+        if kind == "stroke":
+            return replace(self, stroke_mm=self.stroke_mm + 1e3 * fraction * params.stroke)
+        if kind == "pressure":
+            return replace(self, pressure=self.pressure + fraction)
+        if kind == "current" and self.current_limit is not None:
+            return replace(self, current_limit=self.current_limit * (1 - fraction))
+        raise ValueError(f"no {kind!r} margin to tighten (allowed: stroke, pressure, current with a limit)")
 
     def as_dict(self) -> dict:
         return {"pressure_margin": self.pressure, "stroke_margin_mm": self.stroke_mm,

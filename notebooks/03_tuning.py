@@ -120,7 +120,9 @@ fig.tight_layout()
 # PD over a short horizon: `TUNE_RUNS` independent global runs, each refined by the certified local
 # phase (`tuning.tuner.tune`). Each answer is re-simulated exactly (status by R8, inside the design
 # margins, here none: the paper profile), and the winner is checked with CVODES at rtol 1e-10 and over
-# twice the horizon. The certificate is the relative KKT residual of the smooth problem.
+# twice the horizon (a certified answer that leaves a margin only over twice the horizon is backed off:
+# that margin tightened a little, the answer re-solved on the per-sample constraints and re-checked,
+# `tuning.tuner.back_off_long`). The certificate is the relative KKT residual of the smooth problem.
 
 # %%
 sc_tune = PRESETS["paper"].with_horizon(TUNE_HORIZON)

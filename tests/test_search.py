@@ -317,6 +317,27 @@ def test_path_sqp_reaches_the_projection_onto_a_curved_peak_and_certifies_it():
     assert not off["below_tolerance"]
 
 
+def test_path_sqp_restores_an_infeasible_start_only_when_asked_and_reaches_the_same_projection():
+    """From outside the circle (|u| = 0.85 > R: the peak sample over its bound, as a certified answer is once its
+    margin is tightened) the stage refuses to start unless ``restore``; with it, it first halves the excess each
+    step, then converges to the projection solved by hand (``CirclePeakProblem``)."""
+    from tuning.local import FEAS_TOL, PATH_SQP_ITER, path_sqp
+
+    p = CirclePeakProblem()
+    u_star = p.R * np.sqrt(1 - BACKOFF) * np.ones(2) / np.sqrt(2)
+    start = 0.85 * np.array([1.0, 0.8]) / np.linalg.norm([1.0, 0.8])
+    refused = path_sqp(p, start, max_iter=PATH_SQP_ITER, tolerance=KKT_TOL / 4)
+    assert refused.reason == "infeasible start" and refused.iterations == 0
+    assert refused.violation == pytest.approx(0.85 ** 2 / p.R ** 2 - 1 + BACKOFF, rel=1e-12)
+    r = path_sqp(p, start, max_iter=PATH_SQP_ITER, tolerance=KKT_TOL / 4, restore=True)
+    assert r.reason == "converged" and r.optimality <= KKT_TOL / 4 and r.violation <= FEAS_TOL
+    np.testing.assert_allclose(r.u, u_star, atol=2e-4)
+    assert r.J == pytest.approx(100 + 50 * np.sum((u_star - p.a) ** 2), rel=1e-6)
+    # a stage cut short while still outside is not reported converged, whatever its residual
+    short = path_sqp(p, start, max_iter=0, tolerance=1e9, restore=True)
+    assert short.reason == "iteration limit" and short.violation > FEAS_TOL
+
+
 def test_the_sqp_subproblem_is_solved_exactly_against_closed_forms():
     """``_qp_step`` on QPs solved by hand: the projection of a onto a half-space n.d <= beta (min |d - a|^2 / 2:
     d = a - max(0, n.a - beta) n / |n|^2), also with the row repeated and the QP scaled by 1e6 and 1e10 (the

@@ -393,6 +393,7 @@ def test_trust_check_rejects_a_loop_that_cvodes_takes_out_of_the_domain_after_th
     assert out["status"] == "ok" and out["inside_margins"] and out["rel_diff"] <= 1e-4
     assert out["long_horizon_s"] == pytest.approx(0.4) and out["long_status"] == "invalid"
     assert not out["passed"] and out["failed"] == ["CVODES over 0.4 s: invalid"]
+    assert out["long_left"] == "stroke" and out["long_event"].startswith("chamber volume V2 reached zero")
     direct = simulate(sc, "pd", gains, **tight)
     margins = DesignMargins(0.0, 600.0)
     assert np.max(np.abs(direct.y)) > margins.stroke_limit(sc.params) > 0
@@ -420,6 +421,114 @@ def test_trust_check_judges_the_long_horizon_by_cvodes_not_by_an_unresolved_rk4(
     assert out["long_status"] == "ok" and out["long_inside_margins"]
     assert out["long_rk_substeps"] == 8 and out["long_rk_status"] == "left_domain"
     assert out["passed"], out
+
+
+def test_margin_excesses_by_kind_and_their_tightening_against_hand_values():
+    """Table I: stroke s = V0/A1, span = Ps - Pr. A run 1 mm past a 5 mm stroke margin (y_max = s - 4 mm) with
+    P2 50 kPa over Ps - 5 % of the span exceeds the stroke by 1e-3/s and the pressure by 5e4/span; the worst of
+    them is ``excess``. Tightening adds the fraction of the range to the margin of that kind only."""
+    par = Scenario().params
+    s, span = par.stroke, par.Ps - par.Pr
+    m = DesignMargins(0.05, 5.0, 10.0)
+    hi = par.Ps - 0.05 * span
+    ext = (s - 4e-3, -0.1, hi - 1.0, par.Pr + 0.05 * span + 1.0, hi + 5e4, par.Pr + 0.05 * span + 1.0)
+    ex = m.excesses(par, ext, 9.0)
+    assert ex["stroke"] == pytest.approx(1e-3 / s, rel=1e-9)
+    assert ex["pressure"] == pytest.approx(5e4 / span, rel=1e-9)
+    assert ex["current"] == pytest.approx(-0.1, rel=1e-12)
+    assert m.excess(par, ext, 9.0) == max(ex.values()) and "current" not in m.excesses(par, ext)
+    for kind, frac, want in (("stroke", 2e-4, (0.05, 5.0 + 0.2 * s, 10.0)), ("pressure", 2e-4, (0.05 + 2e-4, 5.0, 10.0)),
+                             ("current", 0.01, (0.05, 5.0, 9.9))):
+        t = m.tightened(kind, frac, par)
+        assert (t.pressure, t.stroke_mm, t.current_limit) == pytest.approx(want, rel=1e-12)
+    with pytest.raises(ValueError, match="no 'current' margin"):
+        DesignMargins().tightened("current", 0.01, par)
+
+
+def test_left_margin_names_the_margin_a_run_leaves():
+    """The PD loop of ``test_trust_check_rejects_a_loop_that_cvodes_takes_out_of_the_domain_after_the_tuning_horizon``:
+    over 0.4 s its chamber V2 empties (the stroke); over 0.2 s it is ``ok``, outside a 600 mm stroke margin
+    (|y| <= 49.7 mm) and, with a 45 % pressure margin, outside that one only (its pressures cover more than the
+    middle 10 % of [Pr, Ps], checked on the run itself)."""
+    from tuning.tuner import left_margin
+
+    sc = Scenario(horizon=0.2)
+    gains = {"Kp": 46.41588833612777, "Kd": 1.0}
+    tight = {"integrator": "cvodes", "rtol": 1e-10, "atol": 1e-10}
+    long = simulate(sc.with_horizon(0.4), "pd", gains, **tight)
+    assert long.status == "invalid" and long.domain.event.quantity == "V2"
+    assert left_margin(long, DesignMargins(), sc.params) == "stroke"
+    r = simulate(sc, "pd", gains, **tight)
+    assert left_margin(r, DesignMargins(), sc.params) is None
+    assert left_margin(r, DesignMargins(0.0, 600.0), sc.params) == "stroke"
+    lo, hi = DesignMargins(0.45).pressure_bounds(sc.params)
+    assert min(r.P1.min(), r.P2.min()) < lo or max(r.P1.max(), r.P2.max()) > hi
+    assert left_margin(r, DesignMargins(0.45), sc.params) == "pressure"
+
+
+def _certified_answer(run, gains, mae, iterations, substeps=None):
+    from tuning.local import Certificate
+    from tuning.tuner import Answer
+
+    cert = Certificate(True, 1e-5, KKT_TOL, 1e-7, [], "stand-in", iterations, "converged")
+    return Answer(run, list(gains), cert, mae, "ok", True, iterations=iterations, substeps=substeps)
+
+
+@pytest.mark.slow
+def test_a_certified_answer_that_reaches_the_stroke_end_after_the_horizon_is_backed_off_and_holds():
+    """ADRC ``tuned``'s run 3 answer of ``--seed 3`` (102.578 mm on RK4 x32, certified): CVODES keeps it ``ok``
+    over the 5 s it was tuned on, 0.066 mm from the stroke end, and over 10 s its piston reaches the stroke end at
+    5.246 s (a peak of the reference after the horizon). Backed off (stroke margin + 2e-4 of the stroke), the
+    answer a direct CVODES run keeps ``ok`` over 10 s and 20 s, with its MAE within 1e-4 of the one reported;
+    it costs under 0.1 % of MAE and is certified on the tightened problem, which its certificate names."""
+    from tuning import tuner
+
+    sc = Scenario()
+    names = GAIN_NAMES["adrc"]
+    g = dict(zip(names, (1.0, 193.45535004721236, 12.680393044428678, 11.548233094702512, 20.146375423443814,
+                         0.010454004585511517, 288860.5309140516, 2113.6479521666693)))
+    tight = {"integrator": "cvodes", "rtol": 1e-10, "atol": 1e-10}
+    assert simulate(sc, "adrc", g, **tight).status == "ok"
+    assert simulate(sc.with_horizon(10.0), "adrc", g, **tight).status == "invalid"
+    free = tuple(n for n in names if n != "b0")
+    space = SearchSpace.build("adrc", free, gains_vector(default_gains("adrc")))
+    task = tuner.TuneTask("tuned", space, loop_config(sc, "adrc", "sampled", "rk", 8), (sc,), DesignMargins(),
+                          3, 3, 10, 600, compiled=False)
+    mae0 = simulate(sc, "adrc", g, integrator="rk", substeps=32).metrics.mae_mm
+    a0 = _certified_answer(2, g.values(), mae0, 198, substeps=32)
+    answers = [a0]
+    flags = tuner.back_off_long(task, answers, None, lambda msg: None)
+    new = answers[0]
+    assert new is not a0 and new.run == 2 and new.certificate.converged and new.check["passed"]
+    assert new.certificate.back_off["margin"] == "stroke" and new.certificate.back_off["fraction"] == 2e-4
+    assert new.certificate.back_off["design_margins"]["stroke_margin_mm"] == pytest.approx(0.2 * sc.params.stroke)
+    assert mae0 < new.mae_mm < 1.001 * mae0 and new.iterations <= 600
+    gn = dict(zip(names, new.gains))
+    for T in (10.0, 20.0):
+        assert simulate(sc.with_horizon(T), "adrc", gn, **tight).status == "ok"
+    assert simulate(sc, "adrc", gn, **tight).metrics.mae_mm == pytest.approx(new.mae_mm, rel=1e-4)
+    assert "V2 reached zero" in flags[0] and flags[1].startswith("tuned: backed off: the stroke margin")
+
+
+def test_an_answer_whose_later_exit_the_tuning_horizon_does_not_hold_is_not_backed_off():
+    """The PD loop of ``test_left_margin_names_the_margin_a_run_leaves``, tuned on 0.2 s: CVODES keeps it 156 mm
+    from the stroke end over those 0.2 s, so no tightening of ``LONG_BACK_OFF`` (at most 2.1 mm) binds there; the
+    answer stays as it is (failing its trust check), and the flags say why."""
+    from tuning import tuner
+
+    sc = Scenario(horizon=0.2)
+    gains = {"Kp": 46.41588833612777, "Kd": 1.0}
+    r = simulate(sc, "pd", gains, integrator="cvodes", rtol=1e-10, atol=1e-10)
+    assert sc.params.stroke - np.max(np.abs(r.y)) > 0.15 > tuner.LONG_BACK_OFF[-1] * sc.params.stroke
+    space = SearchSpace.build("pd", ("Kp", "Kd"), gains_vector(default_gains("pd")))
+    task = tuner.TuneTask("tuned", space, loop_config(sc, "pd", "sampled", "rk", 8), (sc,), DesignMargins(), 1, 0,
+                          10, 200, compiled=False)
+    mae = simulate(sc, "pd", gains, integrator="rk", substeps=8).metrics.mae_mm
+    a0 = _certified_answer(0, gains.values(), mae, 10)
+    answers = [a0]
+    flags = tuner.back_off_long(task, answers, None, lambda msg: None)
+    assert answers == [a0] and not a0.check["passed"] and a0.check["long_left"] == "stroke"
+    assert len(flags) == 2 and flags[1].startswith("tuned: not backed off: the answer already keeps 2.08 mm")
 
 
 def test_path_deviation_finds_the_largest_normalised_difference_and_where_it_is():

@@ -92,6 +92,9 @@ class Certificate:
     """For a nominal winner certified on the tuner's RK4 loop: ``path_certificate`` of the same point on RK4 x
     ``PATH_SUBSTEPS`` (``tuning.tuner.resolved_check``), where the tuner's loop does not resolve the pressure
     next to the stroke end; ``substeps``, ``optimality``, ``feasibility``, ``below_tolerance``."""
+    back_off: dict | None = None
+    """For an answer backed off into the interior (``tuning.tuner.back_off_long``): the margin tightened
+    (``margin``, ``fraction`` of its range, the ``design_margins`` it certifies) and ``because``."""
 
     def as_dict(self) -> dict:
         def num(x):
@@ -100,7 +103,7 @@ class Certificate:
         return {"converged": self.converged, "optimality": num(self.optimality), "tolerance": self.tolerance,
                 "feasibility": num(self.feasibility), "active": self.active, "method": self.method,
                 "iterations": self.iterations, "reason": self.reason, "probe": self.probe, "path": self.path,
-                "resolved": self.resolved}
+                "resolved": self.resolved, "back_off": self.back_off}
 
 
 class _Memo:
@@ -588,7 +591,7 @@ def _bfgs_update(H, s, y):
 
 
 def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_SQP_ITER,
-             tolerance: float = KKT_TOL / 4, log=None) -> PathSQP:
+             tolerance: float = KKT_TOL / 4, log=None, restore: bool = False) -> PathSQP:
     """Minimise J of one member subject to the hard path constraints c_k + BACKOFF <= 0 at every sample.
 
     Sequential QP: at u the peaks of the path quantities near their bounds (``_peak_rows``; with a
@@ -606,6 +609,12 @@ def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_S
     trial, it restores a sample that was over the QP's target: ``_restores``). Ends ``converged`` when
     the per-sample KKT residual falls below ``tolerance``, ``stalled`` when the damping passes 1e12, else
     ``iteration limit``. ``log(iteration, J, residual)`` is called every 10 iterations (progress).
+
+    A start outside the constraints (some c_k + BACKOFF above FEAS_TOL) ends ``infeasible start`` at once,
+    unless ``restore``: then the same QP steps are taken while a trial point at least halves the excess
+    over the QP's target, whatever J does, and the stage goes on as above once the point is feasible (it is
+    never ``converged`` outside). ``tuning.tuner.back_off_long`` uses it from a certified answer whose margin
+    it has tightened.
 
     Measured on the paper scenario's ADRC ``tuned`` answer (102.7233 mm, per-sample KKT 1.2e-3) on RK4 x16:
     46 iterations to 102.5776 mm, KKT 1.3e-5 (36 s); from starts 1e-9 .. 1e-6 away 46 .. 63 iterations, all
@@ -641,15 +650,15 @@ def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_S
     v, c, dc = evaluate(u)
     kkt, lam = _path_multipliers(problem, u, v, c, dc)
     worst = _path_worst(problem, v, c)
-    if not np.isfinite(kkt) or not worst <= FEAS_TOL:
+    if not (np.isfinite(kkt) and np.isfinite(worst)) or (worst > FEAS_TOL and not restore):
         return PathSQP(u, float(v.J[0]), 0, kkt, "infeasible start", worst, v)
     H, mu, it = 1e4 * np.eye(n), 0.0, 0
     rejected = False  # the last trial point was rejected: only then may a restoration step raise J
     while it < max_iter:
-        if kkt <= tolerance:
-            return PathSQP(u, float(v.J[0]), it, kkt, "converged", values=v)
+        if kkt <= tolerance and worst <= FEAS_TOL:
+            return PathSQP(u, float(v.J[0]), it, kkt, "converged", worst, v)
         if mu > 1e12:
-            return PathSQP(u, float(v.J[0]), it, kkt, "stalled", values=v)
+            return PathSQP(u, float(v.J[0]), it, kkt, "stalled", worst, v)
         it += 1
         if log is not None and it % 10 == 0:
             log(it, float(v.J[0]), kkt)
@@ -669,10 +678,13 @@ def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_S
             d2 = _qp_step(np.zeros(n), np.eye(n), A, 1e-7 - bx, lo - d, hi - d)
             x = np.clip(x + d2, 0.0, 1.0)
             vx, cx, dcx = evaluate(x)
-        worst_x = _path_worst(problem, vx, cx) if vx.finite else np.inf
-        if vx.finite and np.all(np.isfinite(cx)) and worst_x <= FEAS_TOL and \
-                (vx.J[0] < v.J[0] or (rejected and _restores(worst, worst_x, float(vx.J[0] - v.J[0]),
-                                                             float(v.dJ[0] @ (x - u)), float(v.J[0])))):
+        worst_x = _path_worst(problem, vx, cx) if vx.finite and np.all(np.isfinite(cx)) else np.inf
+        if worst > FEAS_TOL:  # restoring (``restore``): a trial that halves the excess over the QP's target
+            take = worst_x - 1e-7 <= (worst - 1e-7) / 2
+        else:
+            take = worst_x <= FEAS_TOL and (vx.J[0] < v.J[0] or (rejected and _restores(
+                worst, worst_x, float(vx.J[0] - v.J[0]), float(v.dJ[0] @ (x - u)), float(v.J[0]))))
+        if take:
             rejected = False
             kkt, lam = _path_multipliers(problem, x, vx, cx, dcx)
 
@@ -685,7 +697,8 @@ def path_sqp(problem: DesignProblem, u0, member: int = 0, max_iter: int = PATH_S
         else:
             rejected = True
             mu = max(4 * mu, 1e-2 * float(np.trace(H)) / n)
-    return PathSQP(u, float(v.J[0]), it, kkt, "converged" if kkt <= tolerance else "iteration limit", values=v)
+    done = kkt <= tolerance and worst <= FEAS_TOL
+    return PathSQP(u, float(v.J[0]), it, kkt, "converged" if done else "iteration limit", worst, v)
 
 
 def _restores(worst: float, worst_x: float, rise: float, slope: float, J: float) -> bool:

@@ -34,8 +34,13 @@ def _cert(s):
 
 def per_sample(c) -> str:
     """' on the per-sample path constraints' for an answer certified there (``tuning.tuner._path_polish``: a
-    converged certificate that carries its ``path`` measure), else ''."""
-    return " on the per-sample path constraints" if c.get("converged") and c.get("path") else ""
+    converged certificate that carries its ``path`` measure), with the margin it was backed off by
+    (``tuning.tuner.back_off_long``), else ''."""
+    if not (c.get("converged") and c.get("path")):
+        return ""
+    b = c.get("back_off")
+    return " on the per-sample path constraints" + ("" if not b else f" with the {b['margin']} margin tightened by "
+                                                     f"{b['fraction']:g} of its range (backed off)")
 
 
 def probe_text(p) -> str:

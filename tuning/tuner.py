@@ -50,7 +50,7 @@ from ehss_sym.simulation import simulate
 
 from .globalsearch import (PENALTY_MM, SIGMA0, SIGMA0_BY_CONTROLLER, Evaluator, GlobalRun, fitness_of,
                            global_run, violation)
-from .local import KKT_TOL, PATH_SQP_ITER, PATH_SUBSTEPS, Certificate, local_solve, path_certificate, path_sqp
+from .local import FEAS_TOL, KKT_TOL, PATH_SQP_ITER, PATH_SUBSTEPS, Certificate, local_solve, path_certificate, path_sqp
 from .problem import KS_RHO, DesignProblem
 from .space import SearchSpace
 
@@ -85,6 +85,14 @@ the per-sample stage 206 of the 600, and it stopped at its limit uncertified.
 Measured on the paper scenario's ADRC ``tuned`` (seed 0): run 3's answer ends the local phase after 400 of
 its 600; with the polish taking all 200 left (KS residual 4.3e-3 -> 7.7e-4, the MAE unchanged at 102.5869 mm)
 the per-sample stage on RK4 x32 had 15 and stopped at KKT 3.4e-4, not certified."""
+LONG_BACK_OFF = (2e-4, 8e-4, 3.2e-3)
+"""Tightenings tried in turn (``back_off_long``) of the margin that the best certified nominal answer leaves over
+the trust check's long horizon, as fractions of its normalising range (V0/A1: 0.13, 0.52, 2.1 mm of stroke on
+Table I; Ps - Pr: 390, 1560, 6240 Pa). The first is twice ``tuning.local.BACKOFF``. Measured on the paper
+scenario, ``--seed 3``: ADRC ``tuned``'s run 3 answer (102.5779 mm, certified) keeps 0.066 mm of stroke over the
+5 s it is tuned on, and its piston reaches the stroke end at 5.246 s, a peak the 5 s do not hold; tightened by
+0.13 mm the per-sample stage restores and converges in 1 iteration to 102.6480 mm (KKT 5.1e-6), which keeps
+0.195 mm over the 5 s and 0.107 mm over 10 s and 20 s (CVODES)."""
 PATH_FLAG = 1e-3
 """A winner whose tuning discretisation's y, P1 or P2 differs from CVODES's by more than this (normalised by the
 stroke or by Ps - Pr, at any sample; ``path_deviation``) is flagged. Not rejected: the trust check's CVODES run
@@ -170,13 +178,30 @@ def exact_members(cfg, members, gains, margins: DesignMargins, compiled=True, ex
     return maes, inside, status, res
 
 
+def _sim_excesses(r, margins: DesignMargins, params) -> dict[str, float]:
+    """``DesignMargins.excesses`` of a SimResult's samples (a finished run: not empty)."""
+    ext = (np.max(r.y), np.min(r.y), np.max(r.P1), np.min(r.P1), np.max(r.P2), np.min(r.P2))
+    return margins.excesses(params, ext, float(np.max(np.abs(r.current))) if len(r.current) else None)
+
+
 def _sim_inside(r, margins: DesignMargins, params) -> tuple[bool, float]:
     """Whether a SimResult stayed inside the margins, and its worst normalised excess."""
     if r.status != "ok":
         return False, float("inf")
-    ext = (np.max(r.y), np.min(r.y), np.max(r.P1), np.min(r.P1), np.max(r.P2), np.min(r.P2))
-    worst = margins.excess(params, ext, float(np.max(np.abs(r.current))) if len(r.current) else None)
+    worst = max(_sim_excesses(r, margins, params).values())
     return worst <= 0, worst
+
+
+def left_margin(r, margins: DesignMargins, params) -> str | None:
+    """The kind of margin (``stroke``, ``pressure``, ``current``) a SimResult leaves: for a run that ends ``ok``
+    the one exceeded most (None: inside all), else the one its stopping event crosses (a chamber emptying:
+    ``stroke``; a pressure leaving [Pr, Ps]: ``pressure``; None for a non-finite state or a solver failure)."""
+    if r.status == "ok":
+        ex = _sim_excesses(r, margins, params)
+        kind = max(ex, key=ex.get)
+        return kind if ex[kind] > 0 else None
+    event = r.domain.event
+    return None if event is None else {"chamber_volume": "stroke", "pressure": "pressure"}.get(event.kind)
 
 
 def path_deviation(fine, coarse, params) -> dict | None:
@@ -239,6 +264,8 @@ def trust_check(cfg, scenario, gains, mae_mm: float, margins: DesignMargins, che
            "path_substeps": cfg.substeps, "path_deviation": path_deviation(r, rt, scenario.params),
            "long_horizon_s": long_sc.horizon, "long_status": rl.status,
            "long_inside_margins": long_inside, "long_mae_mm": rl.metrics.mae_mm,
+           "long_left": None if long_inside else left_margin(rl, margins, scenario.params),
+           "long_event": None if rl.domain.event is None else rl.domain.event.message,
            "long_rk_substeps": check_cfg.substeps, "long_rk_status": rk.status,
            "long_rk_inside_margins": _sim_inside(rk, margins, scenario.params)[0]}
     if len(members) > 1:
@@ -505,9 +532,12 @@ def _finish(task: TuneTask, outs, executor, say) -> TuneResult:
                 a.iterations += a0.iterations
                 a.certificate.iterations = a.iterations
                 answers[answers.index(a0)] = a
+    back = []
     if not robust and answers:
         _path_polish(task, answers, say)
+        back = back_off_long(task, answers, executor, say)
     best, flags = _winner(task, answers, executor)
+    flags = back + flags
     if best is not None and not robust and best.substeps is None and best.certificate.converged:
         flags += resolved_check(task, best)
     agree = 0
@@ -595,27 +625,103 @@ def _path_polish(task: TuneTask, answers: list[Answer], say) -> None:
 def _path_answer(task: TuneTask, fine: DesignProblem, answers: list[Answer], a0: Answer, r, say) -> None:
     """``_path_polish``'s point ``r`` (from answer ``a0``), certified and re-run on ``fine``'s loop; it
     replaces ``a0`` if inside the margins there with a MAE no higher."""
+    a = _path_result(task, fine, a0, r, say)
+    if a is not None and a.mae_mm <= a0.mae_mm:
+        answers[answers.index(a0)] = a
+
+
+def _path_result(task: TuneTask, fine: DesignProblem, a0: Answer, r, say, back_off: dict | None = None):
+    """The Answer of ``path_sqp``'s point ``r`` from ``a0`` on ``fine`` (certified there by ``path_certificate``,
+    re-run exactly on its loop), or None if it is not finite or not inside the task's margins there."""
     pc = path_certificate(fine, r.u)
     if pc["optimality"] is None:  # not finite
-        return
+        return None
     gains = task.space.gains(r.u)
     maes, inside_now, status, _ = exact_members(fine.cfg, task.members[:1], gains, task.margins, task.compiled)
-    say(f"[{task.label} {task.cfg.controller}] per-sample SQP from run {a0.run + 1}'s answer: {r.iterations} "
+    say(f"[{task.label} {task.cfg.controller}] per-sample SQP from {a0.name}'s answer: {r.iterations} "
         f"iterations, {r.reason} (KKT {pc['optimality']:.2e} on RK4 x{PATH_SUBSTEPS}), exact MAE {_f(maes[0])} mm "
         f"there, {status[0]}")
-    if not (inside_now[0] and maes[0] is not None and maes[0] <= a0.mae_mm):
-        return
+    if not (inside_now[0] and maes[0] is not None):
+        return None
     converged = bool(pc["below_tolerance"])
     cert = Certificate(converged, pc["optimality"], KKT_TOL, pc["feasibility"],
                        [m["constraint"] if m["t_s"] is None else f"{m['constraint']} at {m['t_s']:.3f} s"
                         for m in pc["multipliers"]],
                        PATH_METHOD, a0.iterations + r.iterations,
                        "converged" if converged else f"per-sample kkt residual above tolerance ({r.reason})",
-                       path=pc)
-    answers[answers.index(a0)] = Answer(a0.run, gains, cert, maes[0], status[0], True, active_members=[0],
-                                        iterations=a0.iterations + r.iterations,
-                                        ks_gap=fine.ks_gap(r.values),
-                                        substeps=fine.cfg.substeps, start=a0.start)
+                       path=pc, back_off=back_off)
+    return Answer(a0.run, gains, cert, maes[0], status[0], True, active_members=[0],
+                  iterations=a0.iterations + r.iterations, ks_gap=fine.ks_gap(r.values),
+                  substeps=fine.cfg.substeps, start=a0.start)
+
+
+def back_off_long(task: TuneTask, answers: list[Answer], executor, say) -> list[str]:
+    """The best certified nominal answer, if the trust check rejects it only for leaving a margin over the long
+    horizon, backed off into the interior: the margin it leaves is tightened by each of ``LONG_BACK_OFF`` in
+    turn (``DesignMargins.tightened``), and the per-sample stage (``path_sqp`` with ``restore``: from the
+    answer, now outside the tightened margin, it first takes the steps that halve the excess) solves the
+    tightened problem within what is left of the answer's iteration budget. The first point certified there that
+    passes the trust check against the task's own margins replaces the answer; its certificate's ``back_off``
+    says which margin was tightened, by how much and why. A tightening that the answer already meets over the
+    tuning horizon is skipped (it would not move the answer: what leaves the margin later is not held there).
+    The long horizon is a check, not part of the problem: so the backed-off answer is the certified optimum of a
+    slightly tighter problem, not of the one asked (the issue's "back a failing winner off into the interior
+    ... and re-check"). Returns the flags."""
+    if task.robust:
+        return []
+    cands = sorted((a for a in answers if a.inside and a.certificate.converged), key=lambda a: a.score)
+    if not cands:
+        return []
+    a0 = cands[0]
+    if a0.check is None:
+        a0.check = _trust(task, a0, executor)
+    check = a0.check
+    kind = check.get("long_left")
+    if check["passed"] or kind is None or any(not f.startswith("CVODES over") for f in check["failed"]):
+        return []
+    label, ctrl, params = task.label, task.cfg.controller, task.members[0].params
+    long_s, event = f"{check['long_horizon_s']:g} s", check["long_event"] or check["long_status"]
+    flags = [f"{label}: {a0.name}'s answer ({a0.score:.6g} mm, certified) failed the trust check over {long_s}: {event}"]
+    left = task.max_iter - a0.iterations  # --max-iter stays a hard limit per answer
+    if left <= 0:
+        return flags + [f"{label}: not backed off: no iterations of --max-iter are left to its answer"]
+    fine, u0, tried = _fine_problem(task, task.compiled), task.space.unit(a0.gains), 0
+    for frac in LONG_BACK_OFF:
+        margins = task.margins.tightened(kind, frac, params)
+        tight = replace(fine, margins=margins)
+        if left <= 0 or path_certificate(tight, u0)["feasibility"] <= FEAS_TOL:
+            continue  # budget spent, or a tightening the answer already meets over the tuning horizon
+        tried += 1
+        say(f"[{label} {ctrl}] {a0.name}'s answer leaves the {kind} margin over {long_s}: per-sample SQP with it "
+            f"tightened by {frac:g} of its range, up to {min(PATH_SQP_ITER, left)} iterations")
+        r = path_sqp(tight, u0, max_iter=min(PATH_SQP_ITER, left), restore=True)
+        left -= r.iterations
+        why = {"margin": kind, "fraction": frac, "design_margins": margins.as_dict(),
+               "because": f"{a0.name}'s certified answer ({a0.score:.6g} mm) over {long_s}: {event}"}
+        a = _path_result(task, tight, a0, r, say, why) if r.reason == "converged" else None
+        if a is None or not a.certificate.converged:
+            continue
+        a.check = _trust(task, a, executor)
+        if a.check["passed"]:
+            answers[answers.index(a0)] = a
+            return flags + [f"{label}: backed off: the {kind} margin tightened by {frac:g} of its range "
+                            f"({_tightening(kind, frac, params)}), certified there (KKT {a.certificate.optimality:.1e}) "
+                            f"at {a.score:.6g} mm, {a.score - a0.score:+.3g} mm, and it passes the trust check"]
+    if not tried:
+        return flags + [f"{label}: not backed off: the answer already keeps {_tightening(kind, LONG_BACK_OFF[-1], params)}"
+                        f" inside the {kind} margin over the tuning horizon, so no tightening there moves it; what "
+                        f"leaves the margin later is not held by the tuning horizon"]
+    return flags + [f"{label}: backing off the {kind} margin by up to {LONG_BACK_OFF[-1]:g} of its range gave no "
+                    f"certified answer that passes the trust check"]
+
+
+def _tightening(kind: str, frac: float, params) -> str:
+    """A tightening of ``DesignMargins.tightened`` in the margin's own units."""
+    if kind == "stroke":
+        return f"{1e3 * frac * params.stroke:.3g} mm of stroke"
+    if kind == "pressure":
+        return f"{frac * (params.Ps - params.Pr):.3g} Pa"
+    return f"{frac:g} of the current limit"
 
 
 def _winner(task: TuneTask, answers: list[Answer], executor) -> tuple[Answer | None, list[str]]:

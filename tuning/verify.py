@@ -276,6 +276,7 @@ def tuning_outcomes(report: dict) -> list[dict]:
                      "optimality": cert.get("optimality"), "tolerance": cert.get("tolerance"),
                      "termination": s.get("termination"), "agreement": s.get("agreement"),
                      "found_by": s.get("found_by"), "probe": cert.get("probe"), "path": cert.get("path"),
+                     "back_off": cert.get("back_off"),
                      "path_pressure": None if not dev else max(dev["P1_over_span"], dev["P2_over_span"]),
                      "path_y": None if not dev else dev["y_over_stroke"],
                      "path_at": None if not dev else f"{dev['worst']} at {dev['worst_t_s']:.3f} s",
