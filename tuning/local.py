@@ -570,7 +570,11 @@ def _factor(H) -> np.ndarray:
     directions like the damping's. The least-distance form loses accuracy along directions of H much weaker
     than its largest (min d.diag(1, 1, 1e-9).d/2 + 0.1 d2 over the box [-0.5, 0.5] gives d2 = -0.40, not -0.5;
     at 1e-12 the sign is wrong): such a step is rejected like any poor one, and the damping mu that follows
-    (H + mu I) restores the conditioning."""
+    (H + mu I) restores the conditioning. Measured on the 145 QPs with a gradient of one per-sample stage (ADRC
+    ``tuned_b0``'s box from the ``tuned`` winner, paper scenario, RK4 x32, 2026-12-22; each answer's relative
+    stationarity over non-negative multipliers of its active rows, and its largest row violation): for cond(H)
+    below 1e6 (98 QPs) exact to 8e-15 and 3e-13; 1e6 .. 1e10 (34) stationarity up to 1.3e-3, violation 3e-9;
+    above 1e10 (13, up to 2.3e14) up to 1.9e-2 and 3.4e-4. The stage still converged (118 iterations)."""
     try:
         return np.linalg.cholesky(H)
     except np.linalg.LinAlgError:
