@@ -467,11 +467,10 @@ def test_left_margin_names_the_margin_a_run_leaves():
 
 
 def _certified_answer(run, gains, mae, iterations, substeps=None):
-    from tuning.local import Certificate
-    from tuning.tuner import Answer
-
-    cert = Certificate(True, 1e-5, KKT_TOL, 1e-7, [], "stand-in", iterations, "converged")
-    return Answer(run, list(gains), cert, mae, "ok", True, iterations=iterations, substeps=substeps)
+    """``_answer``'s certified stand-in with these gains, iterations and loop."""
+    a, _ = _answer(run, mae, True)
+    a.gains, a.iterations, a.substeps = list(gains), iterations, substeps
+    return a
 
 
 @pytest.mark.slow

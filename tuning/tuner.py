@@ -677,8 +677,8 @@ def back_off_long(task: TuneTask, answers: list[Answer], executor, say) -> list[
         a0.check = _trust(task, a0, executor)
     check = a0.check
     kind = check.get("long_left")
-    if check["passed"] or kind is None or any(not f.startswith("CVODES over") for f in check["failed"]):
-        return []
+    if kind is None or check["long_inside_margins"] or len(check["failed"]) != 1:
+        return []  # passed, or failed on more than the long horizon (which then is one entry of ``failed``)
     label, ctrl, params = task.label, task.cfg.controller, task.members[0].params
     long_s, event = f"{check['long_horizon_s']:g} s", check["long_event"] or check["long_status"]
     flags = [f"{label}: {a0.name}'s answer ({a0.score:.6g} mm, certified) failed the trust check over {long_s}: {event}"]
