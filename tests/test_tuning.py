@@ -753,7 +753,7 @@ class _Deferred:
 def _event(item):
     kind, arg = item
     if kind == "run":
-        return ("run", arg[0].task.label, arg[0].run)
+        return ("direct" if arg[0].direct else "run", arg[0].task.label, arg[0].run)
     if kind == "fine":
         return ("fine", arg.label, None)
     return ("finish", arg[0].label, None)
@@ -809,10 +809,12 @@ def test_schedule_finishes_a_set_once_its_runs_and_build_are_done_and_before_wai
 
 def test_a_start_from_another_sets_winner_runs_after_that_finish_and_before_the_sets_own(monkeypatch):
     """``TuneTask.start_from`` in ``tuner._schedule`` (stand-in executor of 2 slots, work stubbed) and in
-    ``tune_many``'s serial path: the robust set's start from the ``tuned`` winner is submitted only after the
-    ``tuned`` finish is done, carries that winner's gains and the run index after the set's own runs, and the
-    robust finish waits for it and gets it last; a source without a winner adds no start, and the finish still
-    comes. A start naming no earlier set of the controller is refused."""
+    ``tune_many``'s serial path: the starts from the ``tuned`` winner are submitted only after the ``tuned``
+    finish is done, carry that winner's gains and the run index after the set's own runs, and each set's finish
+    waits for them and gets them last: one local phase for the robust set (submitted first), that and the
+    per-sample stage directly from the winner (``RunJob.direct``) for the nominal one; a source without a
+    winner adds no start, and the finishes still come. A start naming no earlier set of the controller is
+    refused."""
     from types import SimpleNamespace
 
     from tuning import tuner
@@ -821,7 +823,7 @@ def test_a_start_from_another_sets_winner_runs_after_that_finish_and_before_the_
         kind, arg = item
         if kind == "run":
             job = arg[0]
-            return (job.task.label, job.run, job.start), None, 0.0
+            return (job.task.label, job.run, job.start, job.direct), None, 0.0
         task, outs, _ = arg
         best = None if task.label == "lost" else SimpleNamespace(gains=[7.0, 8.0])
         return SimpleNamespace(label=task.label, outs=outs, best=best), []
@@ -832,37 +834,44 @@ def test_a_start_from_another_sets_winner_runs_after_that_finish_and_before_the_
     cfg = loop_config(sc, "pd", "sampled", "rk", 8)
     tuned = tuner.TuneTask("tuned", space, cfg, (sc,), DesignMargins(), 2, 0, 10, 150)
     rob = tuner.TuneTask("robust", space, cfg, (sc, sc), DesignMargins(), 2, 0, 10 ** 6, 150, start_from="tuned")
+    free = tuner.TuneTask("free", space, cfg, (sc,), DesignMargins(), 1, 0, 10, 150, start_from="tuned")
     for source, start in ((tuned, (7.0, 8.0)), (replace(tuned, label="lost"), None)):
-        tasks = [source, replace(rob, start_from=source.label)]
+        tasks = [source, replace(free, start_from=source.label), replace(rob, start_from=source.label)]
         jobs = [(t, j) for t, task in enumerate(tasks) for j in task.jobs()]
         ex = _Deferred(2)
         results = tuner._schedule(tasks, jobs, tuner._start_sources(tasks), ex, None, lambda msg: None)
-        own = [("robust", 0, None), ("robust", 1, None)]
-        assert [o[0] for o in results[1].outs] == own + ([("robust", 2, start)] if start else [])
+        own = [("robust", 0, None, False), ("robust", 1, None, False)]
+        assert [o[0] for o in results[2].outs] == own + ([("robust", 2, start, False)] if start else [])
+        assert [o[0] for o in results[1].outs] == [("free", 0, None, False)] + (
+            [("free", 1, start, False), ("free", 1, start, True)] if start else [])
         events = ex.events
         finish_src = events.index(("done", ("finish", source.label, None)))
         finish_rob = events.index(("submit", ("finish", "robust", None)))
-        assert finish_src < finish_rob
+        finish_free = events.index(("submit", ("finish", "free", None)))
+        assert finish_src < finish_rob and finish_src < finish_free
+        starts = [("run", "robust", 2), ("run", "free", 1), ("direct", "free", 1)]
         if start:
-            assert finish_src < events.index(("submit", ("run", "robust", 2))) < finish_rob
+            at = [events.index(("submit", e)) for e in starts]
+            assert finish_src < at[0] < at[1] < at[2] and at[0] < finish_rob and at[2] < finish_free
         else:
-            assert ("submit", ("run", "robust", 2)) not in events
+            assert not any(("submit", e) in events for e in starts)
     with pytest.raises(ValueError, match="not an earlier set"):
         tuner._start_sources([rob, tuned])
 
     seen = []
 
     def serial_run(item, executor=None):
-        seen.append((item[0].task.label, item[0].run, item[0].start))
+        seen.append((item[0].task.label, item[0].run, item[0].start, item[0].direct))
         return item[0].run
 
     monkeypatch.setattr(tuner, "run_job", serial_run)
     monkeypatch.setattr(tuner, "_finish", lambda task, outs, ex, say: SimpleNamespace(
         outs=outs, best=SimpleNamespace(gains=[3.0, 4.0]) if task.label == "tuned" else None))
-    results = tuner.tune_many([tuned, rob], tuner.SerialExecutor())
-    assert seen == [("tuned", 0, None), ("tuned", 1, None), ("robust", 0, None), ("robust", 1, None),
-                    ("robust", 2, (3.0, 4.0))]
-    assert results[1].outs == [0, 1, 2]
+    results = tuner.tune_many([tuned, rob, free], tuner.SerialExecutor())
+    assert seen == [("tuned", 0, None, False), ("tuned", 1, None, False), ("robust", 0, None, False),
+                    ("robust", 1, None, False), ("robust", 2, (3.0, 4.0), False), ("free", 0, None, False),
+                    ("free", 1, (3.0, 4.0), False), ("free", 1, (3.0, 4.0), True)]
+    assert results[1].outs == [0, 1, 2] and results[2].outs == [0, 1, 1]
 
 
 @pytest.mark.slow
@@ -888,7 +897,7 @@ def test_a_start_from_the_tuned_winner_gives_the_same_answer_on_one_worker_and_t
     got = tuner.tune_many(tasks, get_executor(2))
 
     def key(res):
-        return [(a.run, a.start, list(a.gains), a.score, a.certificate.reason) for a in res.answers]
+        return [(a.run, a.start, a.direct, list(a.gains), a.score, a.certificate.reason) for a in res.answers]
 
     assert [key(r) for r in got] == [key(r) for r in want]
     rob = want[1]
@@ -901,6 +910,43 @@ def test_a_start_from_the_tuned_winner_gives_the_same_answer_on_one_worker_and_t
             _inside_margins(member, start[0].gains, 4, uset.margins)
     # a nominal set's start keeps its name through the finish's polish and per-sample stage
     assert [a.start for a in want[2].answers] == [None, "tuned"] and want[2].answers[1].run == 1
+
+
+@pytest.mark.slow
+def test_the_per_sample_stage_directly_from_the_tuned_winner_meets_the_ks_phase_from_there_and_competes():
+    """A nominal set started from the ``tuned`` winner (``TuneTask.start_from``) also runs the per-sample stage
+    directly from it (``RunJob.direct``, RK4 x32). On a 1 s PD loop at 0.3 m inside the practical margins,
+    where the ``tuned`` set (another seed) ends uncertified at 52.9 mm, the two starts from its winner are
+    two independent solvers on two discretisations: SLSQP on the KS aggregates of RK4 x4 and the SQP on the
+    per-sample constraints of RK4 x32. Both end certified at one point: the same MAE to 1e-5 and the same
+    gains to 1e-3. The direct answer is named for what it is, is not an independent run (not in the
+    agreement), and plain ``simulate`` on RK4 x32 keeps it inside the margins with its reported MAE; the
+    winner is one of the two starts, the lowest MAE of the set."""
+    from ehss_sym.executor import SerialExecutor
+    from tuning import tuner
+    from tuning.uncertainty import load_uncertainty
+
+    sc = Scenario(horizon=1.0, yd_amplitude=0.3)
+    space = SearchSpace.build("pd", ("Kp", "Kd"), [2.0, 0.06])
+    cfg = loop_config(sc, "pd", "sampled", "rk", 4)
+    margins = load_uncertainty("practical").margins
+    tasks = [tuner.TuneTask("tuned", space, cfg, (sc,), margins, 1, 0, 40, 20),
+             tuner.TuneTask("again", space, cfg, (sc,), margins, 1, 1, 40, 20, start_from="tuned")]
+    tuned, again = tuner.tune_many(tasks, SerialExecutor())
+    assert tuned.best is not None and not tuned.best.certificate.converged
+    ks, direct = again.answers[1:]
+    assert (ks.start, ks.direct, ks.name, ks.substeps) == ("tuned", False, "the tuned start", None)
+    assert (direct.start, direct.direct, direct.run, direct.substeps) == ("tuned", True, 1, 32)
+    assert direct.name == "the tuned start's per-sample stage"
+    assert ks.certificate.converged and direct.certificate.converged
+    assert abs(direct.mae_mm - ks.mae_mm) <= 1e-5 * ks.mae_mm
+    assert np.allclose(direct.gains, ks.gains, rtol=1e-3)
+    assert direct.mae_mm < 0.75 * tuned.best.mae_mm
+    r = _inside_margins(sc, direct.gains, 32, margins)
+    assert abs(r.metrics.mae_mm - direct.mae_mm) <= 1e-9 * direct.mae_mm
+    assert again.agreement <= 1  # both starts lie within 0.5 % of the winner: neither is counted
+    assert again.best in (ks, direct) and again.best.score == min(a.score for a in again.answers)
+    assert again.best.check["passed"]
 
 
 def test_a_wider_set_of_differentiated_gains_changes_no_value_or_free_derivative():

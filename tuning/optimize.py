@@ -82,7 +82,9 @@ Measured on the paper scenario (2026-12-21):
   work as a second global run, which it replaces (``ROBUST_RUNS``).
 - ADRC ``tuned_b0``: b0 = 1 is a point of its box, so the start from ``tuned`` begins where that set ended
   (102.58 mm, on the finer RK4 x32). On seed 2, whose three global runs ended at 97.3 .. 103.1 mm uncertified, it ends at
-  93.947 mm, certified (KKT 6.1e-5, per-sample stage), against seed 0's 93.917 mm.
+  93.947 mm, certified (KKT 6.1e-5, per-sample stage), against seed 0's 93.917 mm. A nominal set also runs the
+  per-sample stage directly from that winner (``tuning.tuner.RunJob.direct``, 2026-12-22): on seed 0 it ends at
+  93.8612 mm certified, below the 93.9657 mm of the set's other answers.
 - PD ``robust``: its global runs reach 360.187 mm on every seed; the start from the ``tuned`` winner (which
   rides Ps) ended infeasible after 70 s of work, so PD has none."""
 ROBUST_MAX_ITER = 150
@@ -317,7 +319,8 @@ def run(args, prep, log) -> dict:
             start = f"{ctrl}/{label}" in FROM_TUNED and "tuned" in prep["labels"]
             log(f"[{label} {ctrl}] tuning {', '.join(space.free)} over {len(members)} plant(s), margins "
                 f"{margins.as_dict()}: {runs} global run(s) of {ev} simulations"
-                + (", and a start from the tuned winner" if start else ""))
+                + ("" if not start else ", and a start from the tuned winner" if robust
+                   else ", and two starts from the tuned winner (a local phase, the per-sample stage)"))
             tasks.append(TuneTask(label, space, tune_cfg, tuple(members), margins, runs, args.seed, ev, max_iter,
                                   args.robust_objective if robust else "single", compiled=not args.no_compile,
                                   ks_rho=args.ks_rho, check_cfg=cfg,

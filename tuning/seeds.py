@@ -28,7 +28,7 @@ from ehss_sym.io import check_output_set, json_text, run_guarded, write_output_s
 from ehss_sym.progress import PrintLog
 
 from .optimize import build_parser as optimize_parser, prepare, run
-from .tuner import AGREE_RTOL
+from .tuner import AGREE_RTOL, answer_name
 
 PROG = "seeds"
 DEFAULT_SEEDS = "0,1,2,3"
@@ -93,7 +93,7 @@ def rejections(search: dict) -> list[str]:
     parts of its trust check that failed (``failed``, as ``tuning.tuner.trust_check`` records them)."""
     out = []
     for a in search.get("answers", []):
-        run = f"run {a['run'] + 1}" if a.get("start") is None else f"the {a['start']} start"
+        run = answer_name(a["run"], a.get("start"), bool(a.get("direct")))
         c = a.get("check")
         if not a.get("inside_margins"):
             out.append(f"{run}: outside the margins ({a.get('status')})")

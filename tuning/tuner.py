@@ -29,8 +29,10 @@ ends at 243.2 mm (``results/seeds.md``).
 
 A set can also start one local phase from another set's winner (``TuneTask.start_from``; ADRC's
 ``tuned_b0`` and ``robust`` from the ``tuned`` winner, ``tuning.optimize.FROM_TUNED``): a continuation from
-the nominal optimum, run once that set's finish is in. Its answer competes for the winner like the others,
-is named ``the tuned start`` (``Answer.start``), and is not counted among the independent runs that agree.
+the nominal optimum, run once that set's finish is in. A nominal set also runs the per-sample stage directly
+from there (``RunJob.direct``), beside that local phase. Their answers compete for the winner like the others,
+are named ``the tuned start`` and ``the tuned start's per-sample stage`` (``answer_name``), and are not counted
+among the independent runs that agree.
 """
 from __future__ import annotations
 
@@ -126,12 +128,14 @@ class Answer:
     start: str | None = None
     """The label of the set whose winner started this answer's local phase (``TuneTask.start_from``); None
     for an answer of an independent global run."""
+    direct: bool = False
+    """True for the answer of the per-sample stage run directly from that winner (``RunJob.direct``), with no
+    local phase on the KS aggregates before it."""
 
     @property
     def name(self) -> str:
-        """How the flags and reports name the answer: ``run N``, or ``the tuned start`` for the start from
-        the ``tuned`` winner."""
-        return f"run {self.run + 1}" if self.start is None else f"the {self.start} start"
+        """How the flags and reports name the answer (``answer_name``)."""
+        return answer_name(self.run, self.start, self.direct)
 
     @property
     def score(self) -> float:
@@ -142,7 +146,16 @@ class Answer:
                 "certificate": self.certificate.as_dict(), "mae_mm": self.mae_mm, "status": self.status,
                 "inside_margins": self.inside, "worst_mae_mm": self.worst_mae_mm,
                 "worst_member": self.worst_member, "active_members": self.active_members,
-                "ks_gap": self.ks_gap, "check": self.check, "substeps": self.substeps, "start": self.start}
+                "ks_gap": self.ks_gap, "check": self.check, "substeps": self.substeps, "start": self.start,
+                "direct": self.direct}
+
+
+def answer_name(run: int, start: str | None, direct: bool = False) -> str:
+    """``run N`` (an independent run, ``run`` counted from 0), ``the tuned start`` (the local phase from the
+    ``tuned`` winner) or ``the tuned start's per-sample stage`` (that stage run directly from it)."""
+    if start is None:
+        return f"run {run + 1}"
+    return f"the {start} start" + ("'s per-sample stage" if direct else "")
 
 
 @dataclass
@@ -327,14 +340,16 @@ class TuneTask:
         return self.max_iter if self.robust else max(1, (2 * self.max_iter) // 3)
 
     def jobs(self) -> list["RunJob"]:
-        """The independent runs (the start from ``start_from``'s winner is not one: ``start_job``)."""
+        """The independent runs (the starts from ``start_from``'s winner are not: ``start_jobs``)."""
         return [RunJob(self, r) for r in range(self.runs)]
 
-    def start_job(self, source: "TuneResult | None") -> "RunJob | None":
-        """The local phase from ``source``'s winner (the result of set ``start_from``), or None."""
+    def start_jobs(self, source: "TuneResult | None") -> list["RunJob"]:
+        """The local phase from ``source``'s winner (the result of set ``start_from``) and, for a nominal set,
+        the per-sample stage directly from it (``RunJob.direct``); none without a winner."""
         if self.start_from is None or source is None or source.best is None:
-            return None
-        return RunJob(self, self.runs, tuple(source.best.gains))
+            return []
+        start = tuple(source.best.gains)
+        return [RunJob(self, self.runs, start)] + ([] if self.robust else [RunJob(self, self.runs, start, True)])
 
     def problem(self, cfg=None, members=None, executor=None, compiled: bool | None = None) -> DesignProblem:
         """The set's ``DesignProblem`` on ``cfg`` (default the tuner's loop) over ``members`` (default all),
@@ -386,9 +401,8 @@ def tune_many(tasks, executor=None, log=None) -> list[TuneResult]:
         results: list[TuneResult] = []
         for i, task in enumerate(tasks):  # a start's source set comes earlier (_start_sources)
             outs = [run_job((j, say), executor) for j in task.jobs()]
-            start = task.start_job(results[sources[i]]) if i in sources else None
-            if start is not None:
-                outs.append(run_job((start, say), executor))
+            starts = task.start_jobs(results[sources[i]]) if i in sources else []
+            outs += [run_job((start, say), executor) for start in starts]
             results.append(_finish(task, outs, executor, say))
         return results
 
@@ -411,7 +425,8 @@ def _start_sources(tasks) -> dict[int, int]:
 def _schedule(tasks, jobs, sources, executor, task_log, say) -> list[TuneResult]:
     """``tune_many`` on several workers: at most ``workers`` items at a time, the next one taken from the
     x32 builds, then the finishes that are ready, then the starts from another set's winner (``sources``:
-    task -> the task it starts from; each one queued when that set's finish is in), then the runs
+    task -> the task it starts from; queued when that set's finish is in, a robust set's first, its exchange
+    rounds being the longest of them), then the runs
     (longest first). A nominal set's x32 kernels are built as soon as one of its runs ends with an answer
     inside the margins that is not certified (only then can its finish run the per-sample stage: a set
     whose runs all certify, PD on the paper scenario, never builds them). A set's finish is ready when its runs and that build are
@@ -468,15 +483,15 @@ def _schedule(tasks, jobs, sources, executor, task_log, say) -> list[TuneResult]
                 results[i], lines = out
                 for line in lines:
                     say(line)
-                for d in sorted(d for d, k in sources.items() if k == i):
-                    start = tasks[d].start_job(results[i])
-                    if start is None:  # no winner to start from: the set goes on without
-                        left[d] -= 1
+                for d in sorted((d for d, k in sources.items() if k == i), key=lambda d: (not tasks[d].robust, d)):
+                    new = tasks[d].start_jobs(results[i])
+                    left[d] += len(new) - 1
+                    if not new:  # no winner to start from: the set goes on without
                         ready(d)
-                        continue
-                    jobs.append((d, start))
-                    outs.append(None)
-                    starts.append(("run", len(jobs) - 1))
+                    for start in new:
+                        jobs.append((d, start))
+                        outs.append(None)
+                        starts.append(("run", len(jobs) - 1))
     return results
 
 
@@ -519,8 +534,9 @@ def _finish(task: TuneTask, outs, executor, say) -> TuneResult:
     answers = [a for _, a, _ in outs if a is not None]
     busy = sum(sec for _, _, sec in outs)
     problem = task.problem(executor=executor if robust else None)
-    if not robust and answers and not any(a.inside and a.certificate.converged for a in answers):
-        inside = sorted((a for a in answers if a.inside), key=lambda a: a.score)
+    local = [a for a in answers if not a.direct]  # the answers of a local phase on the KS aggregates
+    if not robust and local and not any(a.inside and a.certificate.converged for a in local):
+        inside = sorted((a for a in local if a.inside), key=lambda a: a.score)
         stopped = bool(inside) and inside[0].certificate.reason == "iteration limit"
         left = max_iter - inside[0].iterations - PATH_RESERVE if stopped else 0
         if left > 0:  # polish the best answer with what is left of its iteration budget, bar PATH_RESERVE
@@ -586,7 +602,8 @@ PATH_METHOD = (f"SQP with second-order correction on the per-sample path constra
 
 
 def _path_polish(task: TuneTask, answers: list[Answer], say) -> None:
-    """The best nominal answer inside the margins, if not certified, refined on the hard path constraints.
+    """The best nominal answer of a KS local phase inside the margins, if not certified, refined on the hard
+    path constraints (a ``RunJob.direct`` answer is already that stage's, and does not stop this one).
 
     ``tuning.local.path_sqp`` runs on RK4 x PATH_SUBSTEPS, with what is left of the answer's iteration
     budget (at most PATH_SQP_ITER), from the best uncertified answer that is feasible there (an answer the
@@ -601,7 +618,7 @@ def _path_polish(task: TuneTask, answers: list[Answer], say) -> None:
     tuner's RK4 x8, which does not resolve the emptying chamber at these answers: ``PATH_FLAG``)."""
     space, cfg = task.space, task.cfg
     fine = None
-    for a0 in sorted((a for a in answers if a.inside), key=lambda a: a.score):
+    for a0 in sorted((a for a in answers if a.inside and not a.direct), key=lambda a: a.score):
         if a0.certificate.converged:
             return
         left = min(PATH_SQP_ITER, task.max_iter - a0.iterations)  # --max-iter stays a hard limit per answer
@@ -625,20 +642,27 @@ def _path_polish(task: TuneTask, answers: list[Answer], say) -> None:
 def _path_answer(task: TuneTask, fine: DesignProblem, answers: list[Answer], a0: Answer, r, say) -> None:
     """``_path_polish``'s point ``r`` (from answer ``a0``), certified and re-run on ``fine``'s loop; it
     replaces ``a0`` if inside the margins there with a MAE no higher."""
-    a = _path_result(task, fine, a0, r, say)
+    a = _path_result(task, fine, r, say, a0)
     if a is not None and a.mae_mm <= a0.mae_mm:
         answers[answers.index(a0)] = a
 
 
-def _path_result(task: TuneTask, fine: DesignProblem, a0: Answer, r, say, back_off: dict | None = None):
-    """The Answer of ``path_sqp``'s point ``r`` from ``a0`` on ``fine`` (certified there by ``path_certificate``,
-    re-run exactly on its loop), or None if it is not finite or not inside the task's margins there."""
+def _path_result(task: TuneTask, fine: DesignProblem, r, say, origin: Answer | None, back_off: dict | None = None):
+    """The Answer of ``path_sqp``'s point ``r`` on ``fine`` (certified there by ``path_certificate``, re-run
+    exactly on its loop), or None if it is not finite or not inside the task's margins there. It keeps the
+    name and adds to the iterations of ``origin``, the answer the stage started from; None: a ``RunJob.direct``
+    stage from the ``start_from`` winner."""
+    if origin is None:
+        run, start, iterations, direct, where = task.runs, task.start_from, 0, True, f"the {task.start_from} winner"
+    else:
+        run, start, iterations, direct = origin.run, origin.start, origin.iterations, origin.direct
+        where = f"{origin.name}'s answer"
     pc = path_certificate(fine, r.u)
     if pc["optimality"] is None:  # not finite
         return None
     gains = task.space.gains(r.u)
     maes, inside_now, status, _ = exact_members(fine.cfg, task.members[:1], gains, task.margins, task.compiled)
-    say(f"[{task.label} {task.cfg.controller}] per-sample SQP from {a0.name}'s answer: {r.iterations} "
+    say(f"[{task.label} {task.cfg.controller}] per-sample SQP from {where}: {r.iterations} "
         f"iterations, {r.reason} (KKT {pc['optimality']:.2e} on RK4 x{PATH_SUBSTEPS}), exact MAE {_f(maes[0])} mm "
         f"there, {status[0]}")
     if not (inside_now[0] and maes[0] is not None):
@@ -647,12 +671,12 @@ def _path_result(task: TuneTask, fine: DesignProblem, a0: Answer, r, say, back_o
     cert = Certificate(converged, pc["optimality"], KKT_TOL, pc["feasibility"],
                        [m["constraint"] if m["t_s"] is None else f"{m['constraint']} at {m['t_s']:.3f} s"
                         for m in pc["multipliers"]],
-                       PATH_METHOD, a0.iterations + r.iterations,
+                       PATH_METHOD, iterations + r.iterations,
                        "converged" if converged else f"per-sample kkt residual above tolerance ({r.reason})",
                        path=pc, back_off=back_off)
-    return Answer(a0.run, gains, cert, maes[0], status[0], True, active_members=[0],
-                  iterations=a0.iterations + r.iterations, ks_gap=fine.ks_gap(r.values),
-                  substeps=fine.cfg.substeps, start=a0.start)
+    return Answer(run, gains, cert, maes[0], status[0], True, active_members=[0],
+                  iterations=iterations + r.iterations, ks_gap=fine.ks_gap(r.values),
+                  substeps=fine.cfg.substeps, start=start, direct=direct)
 
 
 def back_off_long(task: TuneTask, answers: list[Answer], executor, say) -> list[str]:
@@ -698,7 +722,7 @@ def back_off_long(task: TuneTask, answers: list[Answer], executor, say) -> list[
         left -= r.iterations
         why = {"margin": kind, "fraction": frac, "design_margins": margins.as_dict(),
                "because": f"{a0.name}'s certified answer ({a0.score:.6g} mm) over {long_s}: {event}"}
-        a = _path_result(task, tight, a0, r, say, why) if r.reason == "converged" else None
+        a = _path_result(task, tight, r, say, a0, why) if r.reason == "converged" else None
         if a is None or not a.certificate.converged:
             continue
         a.check = _trust(task, a, executor)
@@ -777,11 +801,19 @@ def _trust(task: TuneTask, a: Answer, executor) -> dict:
 @dataclass(frozen=True)
 class RunJob:
     """Independent run ``run`` of ``task``: its global phase and the local phase from its best point; or,
-    with ``start`` (gains, controller order), the local phase from there (``TuneTask.start_job``)."""
+    with ``start`` (gains, controller order), the local phase from there (``TuneTask.start_jobs``)."""
 
     task: TuneTask
     run: int
     start: tuple | None = None
+    direct: bool = False
+    """With ``start`` (a nominal set): the per-sample stage (``tuning.local.path_sqp`` on RK4 x PATH_SUBSTEPS)
+    directly from there instead of the local phase on the KS aggregates. The ``tuned`` winner is certified
+    on those constraints, so for ``tuned_b0`` it is a feasible start with b0 = 1 for them. Measured on the
+    paper scenario, 2026-12-22, from each seed's ``tuned`` winner: 93.8612 mm certified (KKT 1.1e-5, 118
+    iterations, 26 s) on seed 0, where the KS phase from the same point ended at 101.35 mm (not certified)
+    and the set's best other answer at 93.9657 mm; 94.4556 (certified), 94.6090 (stalled) and 93.9699 mm
+    (certified) on seeds 1 to 3, above their best other answers (93.9775, 93.9227, 93.9485 mm)."""
 
 
 def _build_items(tasks) -> list[tuple[str, TuneTask]]:
@@ -841,6 +873,8 @@ def run_job(item, executor=None) -> tuple[GlobalRun, "Answer | None", float]:
     with threadpool_limits(limits=1):
         def glog(gen, f):
             say(f"[{label} {ctrl}] global run {r + 1}/{t.runs} generation {gen}: best fitness {f:.4f} mm")
+        if job.direct:
+            return _direct_job(job, say, t0)
         if job.start is not None:
             g = _start_point(t, job, executor)
             say(f"[{label} {ctrl}] run {r + 1}: the local phase starts from the {t.start_from} winner "
@@ -861,6 +895,26 @@ def run_job(item, executor=None) -> tuple[GlobalRun, "Answer | None", float]:
         problem = t.problem(executor=executor if t.robust else None)
         a = _refine(problem, g, t.members, t.margins, t.run_iter, t.objective, t.compiled, executor, say, label)
         a.start = None if job.start is None else t.start_from
+    return g, a, time.perf_counter() - t0
+
+
+def _direct_job(job: "RunJob", say, t0: float) -> tuple[GlobalRun, "Answer | None", float]:
+    """``run_job`` of a ``RunJob.direct``: the per-sample stage from the start's point (clipped into the box),
+    within ``--max-iter`` (at most PATH_SQP_ITER iterations); no answer if it is not feasible there."""
+    t = job.task
+    ctrl, tag = t.cfg.controller, f"[{t.label} {t.cfg.controller}]"
+    u = np.clip(t.space.unit(list(job.start)), 0.0, 1.0)
+    g = GlobalRun(job.run, -1, u, float("nan"), 0, 0, f"start: the {t.start_from} winner, per-sample stage")
+    fine, n = _fine_problem(t, t.compiled), min(PATH_SQP_ITER, t.max_iter)
+    say(f"{tag} per-sample SQP directly from the {t.start_from} winner: up to {n} iterations on RK4 x{PATH_SUBSTEPS}")
+    r = path_sqp(fine, u, max_iter=n,
+                 log=lambda it, J, kkt: say(f"{tag} per-sample SQP from the {t.start_from} winner, iteration {it}: "
+                                            f"J {J:.4f} mm, KKT {kkt:.2e}"))
+    if r.reason == "infeasible start":
+        say(f"{tag} the {t.start_from} winner is not feasible on RK4 x{PATH_SUBSTEPS} for {ctrl} {t.label} (a "
+            f"per-sample constraint with its back-off is violated by {r.violation:.1e}): not a start")
+        return g, None, time.perf_counter() - t0
+    a = _path_result(t, fine, r, say, None)
     return g, a, time.perf_counter() - t0
 
 

@@ -316,7 +316,8 @@ def tuning_lines(rows: list[dict]) -> list[str]:
                   "an upper bound on what the gains can do, not yet a reproduced optimum."]
     started = [f"{r['controller']} {r['label']}" for r in rows if _started(r)]
     if started:
-        L += ["", f"Found by the local phase started at the `tuned` winner, not by an independent run: "
+        L += ["", f"Found by a start from the `tuned` winner (`found_by`: its local phase, or for a nominal set "
+                  f"its per-sample stage), not by an independent run: "
                   f"{', '.join(started)} (`tuning.optimize.FROM_TUNED`). Whether it holds on other seeds: "
                   "`results/seeds.md` (`python -m tuning.seeds`)."]
     return L + [""]
