@@ -111,13 +111,15 @@ def test_rejections_name_the_part_of_the_trust_check_that_failed():
         {"run": 3, "inside_margins": True, "check": members_bad, "start": None},
         {"run": 4, "inside_margins": True, "check": None},  # never checked: a better answer was taken
         {"run": 5, "inside_margins": True, "check": long_bad, "start": "tuned"},
+        {"run": 5, "inside_margins": True, "check": long_bad, "start": "tuned", "direct": True},
     ]}
     assert seeds.rejections(search) == [
         "run 1: outside the margins (left_domain)",
         "run 2: trust check failed (CVODES over 10 s: invalid)",
         "run 4: trust check failed (a member re-run on RK4 x8 leaves the margins; worst member MAE on RK4 x8 "
         "off by 0.0003)",
-        "the tuned start: trust check failed (CVODES over 10 s: invalid)"]
+        "the tuned start: trust check failed (CVODES over 10 s: invalid)",
+        "the tuned start's per-sample stage: trust check failed (CVODES over 10 s: invalid)"]
     report = _report([("adrc", "robust", None, None, False)])
     report["searches"]["adrc/robust"] = search
     (row,) = seeds.compare([(s, seeds.winners(report, s)) for s in (3, 4)])

@@ -74,7 +74,8 @@ class SeedWinner:
     why: tuple[str, ...] = ()
     """Without a winner: why each answer was not taken (``rejections``)."""
     found_by: str | None = None
-    """Which answer won: ``run N`` (a global run) or ``the tuned start`` (``tuning.tuner.Answer.name``)."""
+    """Which answer won: ``run N`` (a global run), ``the tuned start`` or ``the tuned start's per-sample stage``
+    (``tuning.tuner.answer_name``)."""
 
     @classmethod
     def missing(cls, seed: int, flags=(), why=()) -> "SeedWinner":
@@ -164,7 +165,8 @@ def markdown(report: dict) -> str:
              f"Each seed is a whole `{report['command_per_seed']}` run. A cell is that seed's winner: the MAE "
              "[mm] (for `robust`, the worst-case MAE over the uncertainty set), `c` when certified converged, "
              "and how many of the seed's global runs agree with it (`tuned start` when the winner came from the "
-             "local phase started at the `tuned` winner, not from a global run). A set has a result when every "
+             "local phase started at the `tuned` winner, `tuned start's per-sample stage` from the per-sample "
+             "stage started there, not from a global run). A set has a result when every "
              f"seed reaches the best value within {100 * AGREE_RTOL:g} %.", "",
              "| controller | label | " + " | ".join(f"seed {s}" for s in seeds)
              + f" | seeds within {100 * AGREE_RTOL:g} % | certified |",
