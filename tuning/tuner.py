@@ -616,7 +616,7 @@ def _path_polish(task: TuneTask, answers: list[Answer], say) -> None:
     inside the margins and its MAE is not higher. The certificate says which problem it certifies
     (``method``: the hard per-sample constraints on RK4 x PATH_SUBSTEPS, not the KS aggregates on the
     tuner's RK4 x8, which does not resolve the emptying chamber at these answers: ``PATH_FLAG``)."""
-    space, cfg = task.space, task.cfg
+    space = task.space
     fine = None
     for a0 in sorted((a for a in answers if a.inside and not a.direct), key=lambda a: a.score):
         if a0.certificate.converged:
@@ -626,17 +626,26 @@ def _path_polish(task: TuneTask, answers: list[Answer], say) -> None:
             continue
         if fine is None:
             fine = _fine_problem(task, task.compiled)
-        say(f"[{task.label} {cfg.controller}] per-sample SQP from run {a0.run + 1}'s answer (KS residual "
-            f"{a0.certificate.optimality:.2e}): up to {left} iterations on RK4 x{PATH_SUBSTEPS}")
-        r = path_sqp(fine, space.unit(a0.gains), max_iter=left,
-                     log=lambda it, J, kkt: say(f"[{task.label} {cfg.controller}] per-sample SQP iteration {it}: "
-                                                f"J {J:.4f} mm, KKT {kkt:.2e}"))
-        if r.reason == "infeasible start":
-            say(f"[{task.label} {cfg.controller}] run {a0.run + 1}'s answer is not feasible on RK4 x{PATH_SUBSTEPS} "
-                f"(a per-sample constraint with its back-off is violated by {r.violation:.1e}): not a start")
+        r = _path_stage(task, fine, space.unit(a0.gains), left, f"{a0.name}'s answer", say,
+                        f" (KS residual {a0.certificate.optimality:.2e})")
+        if r is None:
             continue
         _path_answer(task, fine, answers, a0, r, say)
         return
+
+
+def _path_stage(task: TuneTask, fine: DesignProblem, u, n: int, src: str, say, note: str = ""):
+    """``path_sqp`` on ``fine`` from unit point ``u`` (``src`` names it in the log), at most ``n`` iterations, its
+    progress said; None, said in one line, for a start that violates a per-sample constraint there."""
+    tag = f"[{task.label} {task.cfg.controller}]"
+    say(f"{tag} per-sample SQP from {src}{note}: up to {n} iterations on RK4 x{PATH_SUBSTEPS}")
+    r = path_sqp(fine, u, max_iter=n,
+                 log=lambda it, J, kkt: say(f"{tag} per-sample SQP iteration {it}: J {J:.4f} mm, KKT {kkt:.2e}"))
+    if r.reason == "infeasible start":
+        say(f"{tag} {src} is not feasible on RK4 x{PATH_SUBSTEPS} (a per-sample constraint with its back-off is "
+            f"violated by {r.violation:.1e}): not a start")
+        return None
+    return r
 
 
 def _path_answer(task: TuneTask, fine: DesignProblem, answers: list[Answer], a0: Answer, r, say) -> None:
@@ -902,19 +911,11 @@ def _direct_job(job: "RunJob", say, t0: float) -> tuple[GlobalRun, "Answer | Non
     """``run_job`` of a ``RunJob.direct``: the per-sample stage from the start's point (clipped into the box),
     within ``--max-iter`` (at most PATH_SQP_ITER iterations); no answer if it is not feasible there."""
     t = job.task
-    ctrl, tag = t.cfg.controller, f"[{t.label} {t.cfg.controller}]"
     u = np.clip(t.space.unit(list(job.start)), 0.0, 1.0)
     g = GlobalRun(job.run, -1, u, float("nan"), 0, 0, f"start: the {t.start_from} winner, per-sample stage")
-    fine, n = _fine_problem(t, t.compiled), min(PATH_SQP_ITER, t.max_iter)
-    say(f"{tag} per-sample SQP directly from the {t.start_from} winner: up to {n} iterations on RK4 x{PATH_SUBSTEPS}")
-    r = path_sqp(fine, u, max_iter=n,
-                 log=lambda it, J, kkt: say(f"{tag} per-sample SQP from the {t.start_from} winner, iteration {it}: "
-                                            f"J {J:.4f} mm, KKT {kkt:.2e}"))
-    if r.reason == "infeasible start":
-        say(f"{tag} the {t.start_from} winner is not feasible on RK4 x{PATH_SUBSTEPS} for {ctrl} {t.label} (a "
-            f"per-sample constraint with its back-off is violated by {r.violation:.1e}): not a start")
-        return g, None, time.perf_counter() - t0
-    a = _path_result(t, fine, r, say, None)
+    fine = _fine_problem(t, t.compiled)
+    r = _path_stage(t, fine, u, min(PATH_SQP_ITER, t.max_iter), f"the {t.start_from} winner", say)
+    a = None if r is None else _path_result(t, fine, r, say, None)
     return g, a, time.perf_counter() - t0
 
 
